@@ -1,0 +1,1 @@
+//! splat-wgpu: tile-based Gaussian rasterizer (filled by issue 3).

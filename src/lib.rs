@@ -1,1 +1,9 @@
-pub mod placeholder {}
+//! nodrift3r: pose-free feed-forward 3D reconstruction (Depth Anything 3 on candle).
+//!
+//! Module map (mirrors the paper's boxes):
+//! - `config`     — model presets and config.json parsing
+//! - `weights`    — strict safetensors loading (local folder or hf-hub)
+//! - `preprocess` — image loading and the reference's resize/crop/normalise pipeline
+//! - `model`      — backbone (DINOv2 + cross-view attention), heads, camera enc/dec, Gaussian adapter
+//! - `geometry`   — poses, quaternions, the ray->pose solver, depth->points
+//! - `export`     — npz / cameras.json / ply writers

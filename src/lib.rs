@@ -7,3 +7,4 @@
 //! - `model`      — backbone (DINOv2 + cross-view attention), heads, camera enc/dec, Gaussian adapter
 //! - `geometry`   — poses, quaternions, the ray->pose solver, depth->points
 //! - `export`     — npz / cameras.json / ply writers
+pub mod model;

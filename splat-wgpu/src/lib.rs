@@ -1,1 +1,13 @@
-//! splat-wgpu: tile-based Gaussian rasterizer (filled by issue 3).
+//! splat-wgpu: a differentiable tile-based 3D Gaussian rasterizer in WGSL compute shaders (wgpu), with a
+//! plain-Rust reference implementation of the same maths.
+//!
+//! Conventions (gsplat's): OpenCV camera axes, pixel centres at +0.5, `w2c` row-major; Gaussians with
+//! linear scales, activated opacities, unnormalised wxyz quaternions and SH coefficients `[N, K, 3]`.
+pub mod cpu;
+pub mod math;
+pub mod real;
+pub mod sh;
+pub mod types;
+
+pub use real::Real;
+pub use types::*;

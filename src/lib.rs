@@ -8,3 +8,5 @@
 //! - `geometry`   — poses, quaternions, the ray->pose solver, depth->points
 //! - `export`     — npz / cameras.json / ply writers
 pub mod model;
+pub mod config;
+pub mod weights;

@@ -1,0 +1,231 @@
+//! Weight loading: where the files come from (a local folder or an HF repo through hf-hub) and a strict
+//! safetensors backend for `candle_nn::VarBuilder`.
+//!
+//! Strict means: every tensor the network asks for must exist with exactly the requested shape, and every
+//! tensor in the file must be consumed by the network. The only mapping is the release's one shared
+//! LayerNorm (DA3_SPEC g): `output_conv2_aux.{1,2,3}.2.*` are read from `output_conv2_aux.0.2.*`.
+
+use anyhow::{bail, Context, Result};
+use candle_core::{safetensors::MmapedSafetensors, DType, Device, Shape, Tensor};
+use candle_nn::{var_builder::SimpleBackend, Init, VarBuilder};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use crate::config::{self, ModelConfig};
+
+pub const DEFAULT_MODEL: &str = "depth-anything/DA3-LARGE-1.1";
+
+/// The files of one model.
+#[derive(Debug, Clone)]
+pub struct ModelFiles {
+    pub config: PathBuf,
+    pub weights: PathBuf,
+    /// what the user named (folder or repo id), for messages
+    pub origin: String,
+}
+
+fn is_truthy(var: &str) -> bool {
+    std::env::var(var).map(|v| matches!(v.to_ascii_lowercase().as_str(), "1" | "true" | "yes" | "on")).unwrap_or(false)
+}
+
+/// Resolves `--model`: an existing folder, or an HF repo id (`owner/name`) looked up in the hf-hub cache
+/// (`HF_HOME`) and downloaded unless `HF_HUB_OFFLINE` is set.
+pub fn resolve_model(spec: &str) -> Result<ModelFiles> {
+    let path = Path::new(spec);
+    if path.exists() {
+        if !path.is_dir() {
+            bail!("model path {} is not a folder (expected a folder with config.json and model.safetensors)", path.display());
+        }
+        let files = ModelFiles {
+            config: path.join("config.json"),
+            weights: path.join("model.safetensors"),
+            origin: spec.to_string(),
+        };
+        for f in [&files.config, &files.weights] {
+            if !f.is_file() {
+                bail!("model folder {} has no {}", path.display(), f.file_name().unwrap().to_string_lossy());
+            }
+        }
+        return Ok(files);
+    }
+    let looks_like_repo = spec.split('/').count() == 2 && !spec.starts_with('.') && !spec.contains('\\');
+    if !looks_like_repo {
+        bail!("model `{spec}` is neither an existing folder nor an HF repo id like `{DEFAULT_MODEL}`");
+    }
+    fetch_from_hub(spec)
+}
+
+fn fetch_from_hub(repo_id: &str) -> Result<ModelFiles> {
+    let hint = format!(
+        "download config.json and model.safetensors of `{repo_id}` on a machine with access, copy them into a folder \
+         and pass `--model /path/to/that/folder`"
+    );
+    let cache = hf_hub::Cache::from_env();
+    let cached = cache.model(repo_id.to_string());
+    if let (Some(config), Some(weights)) = (cached.get("config.json"), cached.get("model.safetensors")) {
+        return Ok(ModelFiles { config, weights, origin: repo_id.to_string() });
+    }
+    if is_truthy("HF_HUB_OFFLINE") {
+        bail!("`{repo_id}` is not in the hf-hub cache {} and HF_HUB_OFFLINE is set; {hint}", cache.path().display());
+    }
+    let api = hf_hub::api::sync::ApiBuilder::from_cache(cache)
+        .with_retries(0)
+        .with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .build()
+        .context("cannot set up the hf-hub client")?;
+    let repo = api.model(repo_id.to_string());
+    let get = |name: &str| {
+        repo.get(name).with_context(|| format!("cannot fetch {name} of `{repo_id}` from the Hub; {hint}"))
+    };
+    let config = get("config.json")?;
+    let weights = get("model.safetensors")?;
+    Ok(ModelFiles { config, weights, origin: repo_id.to_string() })
+}
+
+impl ModelFiles {
+    /// Parses config.json; a repo id that names an official preset falls back to that preset when the
+    /// config carries no architecture.
+    pub fn model_config(&self) -> Result<ModelConfig> {
+        let parsed = ModelConfig::from_file(&self.config);
+        match (&parsed, config::preset_for_repo(&self.origin)) {
+            (Err(_), Some(p)) if !Path::new(&self.origin).exists() => config::preset(p),
+            _ => parsed,
+        }
+    }
+}
+
+/// The shared-LayerNorm alias of the release: which stored key serves a requested one.
+pub fn stored_name(name: &str) -> std::borrow::Cow<'_, str> {
+    for level in ["1", "2", "3"] {
+        let needle = format!("output_conv2_aux.{level}.2.");
+        if let Some(pos) = name.find(&needle) {
+            let mut s = name.to_string();
+            s.replace_range(pos..pos + needle.len(), "output_conv2_aux.0.2.");
+            return s.into();
+        }
+    }
+    name.into()
+}
+
+/// Strict safetensors backend that records what the network consumed.
+pub struct StrictSafetensors {
+    file: PathBuf,
+    st: MmapedSafetensors,
+    used: Arc<Mutex<BTreeSet<String>>>,
+}
+
+impl StrictSafetensors {
+    pub fn open(file: &Path) -> Result<Self> {
+        // SAFETY: the file is mapped read-only; modifying it while loaded is the user's error, as in candle.
+        let st = unsafe { MmapedSafetensors::new(file) }
+            .with_context(|| format!("{} is not a readable safetensors file", file.display()))?;
+        Ok(Self { file: file.to_path_buf(), st, used: Default::default() })
+    }
+
+    /// Names and shapes of every tensor in the file.
+    pub fn inventory(&self) -> BTreeMap<String, Vec<usize>> {
+        self.st.tensors().into_iter().map(|(n, v)| (n, v.shape().to_vec())).collect()
+    }
+
+    pub fn used_handle(&self) -> Arc<Mutex<BTreeSet<String>>> {
+        self.used.clone()
+    }
+}
+
+impl SimpleBackend for StrictSafetensors {
+    fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let stored = stored_name(name);
+        let view = self.st.get(&stored).map_err(|_| {
+            candle_core::Error::Msg(format!(
+                "{}: missing tensor `{stored}` (expected shape {:?})",
+                self.file.display(),
+                s.dims()
+            ))
+        })?;
+        if view.shape() != s.dims() {
+            return Err(candle_core::Error::Msg(format!(
+                "{}: tensor `{stored}` has shape {:?}, the model expects {:?}",
+                self.file.display(),
+                view.shape(),
+                s.dims()
+            )));
+        }
+        self.used.lock().unwrap().insert(stored.to_string());
+        self.st.load(&stored, dev)?.to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let stored = stored_name(name);
+        self.used.lock().unwrap().insert(stored.to_string());
+        self.st.load(&stored, dev)?.to_dtype(dtype)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.st.get(&stored_name(name)).is_ok()
+    }
+}
+
+/// A VarBuilder over a strict file, plus the check to run once the network is built.
+pub struct StrictLoader {
+    pub vb: VarBuilder<'static>,
+    file: PathBuf,
+    inventory: BTreeMap<String, Vec<usize>>,
+    used: Arc<Mutex<BTreeSet<String>>>,
+}
+
+impl StrictLoader {
+    pub fn new(file: &Path, dtype: DType, device: &Device) -> Result<Self> {
+        let backend = StrictSafetensors::open(file)?;
+        let inventory = backend.inventory();
+        let used = backend.used_handle();
+        let vb = VarBuilder::from_backend(Box::new(backend), dtype, device.clone());
+        Ok(Self { vb, file: file.to_path_buf(), inventory, used })
+    }
+
+    /// Errors when the file holds tensors the network never asked for.
+    pub fn finish(self) -> Result<()> {
+        let used = self.used.lock().unwrap();
+        let unexpected: Vec<_> = self.inventory.keys().filter(|k| !used.contains(*k)).cloned().collect();
+        if !unexpected.is_empty() {
+            let shown: Vec<_> = unexpected.iter().take(8).map(|k| format!("{k} {:?}", self.inventory[k])).collect();
+            bail!(
+                "{}: {} unexpected tensor(s) that this model architecture does not have: {}{}",
+                self.file.display(),
+                unexpected.len(),
+                shown.join(", "),
+                if unexpected.len() > 8 { ", ..." } else { "" }
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Backend that hands out zero-cost broadcast zeros and records every requested (name, shape):
+/// how the engine states which keys a preset needs without allocating its weights.
+#[derive(Default, Clone)]
+pub struct KeyRecorder {
+    pub keys: Arc<Mutex<BTreeMap<String, Vec<usize>>>>,
+}
+
+impl SimpleBackend for KeyRecorder {
+    fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.keys.lock().unwrap().insert(stored_name(name).into_owned(), s.dims().to_vec());
+        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
+    }
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        Err(candle_core::Error::Msg(format!("KeyRecorder: `{name}` requested without a shape")))
+    }
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}
+
+impl KeyRecorder {
+    pub fn var_builder(&self) -> VarBuilder<'static> {
+        VarBuilder::from_backend(Box::new(self.clone()), DType::F32, Device::Cpu)
+    }
+    pub fn recorded(&self) -> BTreeMap<String, Vec<usize>> {
+        self.keys.lock().unwrap().clone()
+    }
+}

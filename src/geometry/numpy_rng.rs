@@ -160,10 +160,11 @@ impl NumpyPcg64 {
         m >> 32
     }
 
-    /// numpy `Generator._shuffle_int(n, first, data)`: swaps i = n-1 … first.
+    /// numpy `_shuffle_int(n, first, data)`: swaps i = n-1 … first with
+    /// j = random_bounded_uint64(0, i) (Lemire).
     fn shuffle_tail(&mut self, data: &mut [u64], first: usize) {
         for i in (first..data.len()).rev() {
-            let j = self.random_interval(i as u64) as usize;
+            let j = self.bounded_lemire_u32(i as u32) as usize;
             data.swap(i, j);
         }
     }

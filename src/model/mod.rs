@@ -3,6 +3,7 @@
 
 pub mod backbone;
 pub mod block;
+pub mod dpt;
 pub mod ops;
 pub mod ref_view;
 pub mod rope;

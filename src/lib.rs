@@ -10,3 +10,8 @@
 pub mod model;
 pub mod config;
 pub mod weights;
+pub mod geometry;
+pub mod export;
+pub mod inputs;
+pub mod prediction;
+pub mod progress;

@@ -3,7 +3,9 @@
 
 pub mod backbone;
 pub mod block;
+pub mod camera;
 pub mod dpt;
+pub mod net;
 pub mod ops;
 pub mod ref_view;
 pub mod rope;

@@ -1,0 +1,87 @@
+//! `cameras.json`: `{"cameras": [{"name", "width", "height", "fx", "fy", "cx", "cy", "w2c": 4x4 row-major}]}`,
+//! OpenCV axes (x right, y down, z forward). `reconstruct --export cameras` writes it, `render --cameras`
+//! reads it.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+use super::write_atomically;
+use crate::prediction::Prediction;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraRecord {
+    pub name: String,
+    pub width: usize,
+    pub height: usize,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    /// world-to-camera, row-major
+    pub w2c: [[f64; 4]; 4],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraFile {
+    pub cameras: Vec<CameraRecord>,
+}
+
+pub fn cameras_of(pred: &Prediction) -> Result<CameraFile> {
+    let (Some(ext), Some(k)) = (&pred.extrinsics, &pred.intrinsics) else {
+        bail!("this model predicts no cameras (metric/mono models have no camera head); drop `cameras` from --export");
+    };
+    let cameras = pred
+        .names
+        .iter()
+        .zip(ext.iter().zip(k))
+        .map(|(name, (e, k))| {
+            let mut w2c = [[0.0; 4]; 4];
+            for r in 0..3 {
+                for c in 0..4 {
+                    w2c[r][c] = e[(r, c)];
+                }
+            }
+            w2c[3][3] = 1.0;
+            CameraRecord {
+                name: name.clone(),
+                width: pred.width,
+                height: pred.height,
+                fx: k[(0, 0)],
+                fy: k[(1, 1)],
+                cx: k[(0, 2)],
+                cy: k[(1, 2)],
+                w2c,
+            }
+        })
+        .collect();
+    Ok(CameraFile { cameras })
+}
+
+pub fn write_cameras(file: &CameraFile, dest: &Path) -> Result<()> {
+    let text = serde_json::to_string_pretty(file)?;
+    write_atomically(dest, |tmp| Ok(std::fs::write(tmp, text.as_bytes())?))
+}
+
+/// Reads and validates a cameras file; errors name the file and the offending camera.
+pub fn read_cameras(path: &Path) -> Result<CameraFile> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let file: CameraFile =
+        serde_json::from_str(&text).with_context(|| format!("{} is not a valid cameras file", path.display()))?;
+    if file.cameras.is_empty() {
+        bail!("{}: `cameras` is empty", path.display());
+    }
+    for (i, c) in file.cameras.iter().enumerate() {
+        let finite = [c.fx, c.fy, c.cx, c.cy].iter().chain(c.w2c.iter().flatten()).all(|v| v.is_finite());
+        if c.width == 0 || c.height == 0 || c.fx <= 0.0 || c.fy <= 0.0 || !finite {
+            bail!("{}: camera {i} (`{}`) needs positive width/height/fx/fy and finite values", path.display(), c.name);
+        }
+        if c.w2c[3] != [0.0, 0.0, 0.0, 1.0] {
+            bail!("{}: camera {i} (`{}`): the last w2c row must be [0, 0, 0, 1]", path.display(), c.name);
+        }
+        if c.name.is_empty() || c.name.contains(['/', '\\']) {
+            bail!("{}: camera {i} needs a plain file name as `name`, got `{}`", path.display(), c.name);
+        }
+    }
+    Ok(file)
+}

@@ -1,0 +1,61 @@
+//! Writers for the reconstruction outputs. Every file is written to a temporary name beside its
+//! destination and renamed into place, so a failure never leaves a half-written output.
+
+pub mod cameras;
+pub mod npz;
+pub mod points;
+
+use anyhow::{Context, Result};
+use std::path::{Path, PathBuf};
+
+/// `dir/.name.tmp-<pid>`: same filesystem as the destination, so the rename is atomic.
+pub fn temp_path(dest: &Path) -> PathBuf {
+    let name = dest.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    dest.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Runs `write` against a temporary path and renames it to `dest` on success.
+pub fn write_atomically(dest: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let tmp = temp_path(dest);
+    let result = write(&tmp).and_then(|_| {
+        std::fs::rename(&tmp, dest).with_context(|| format!("cannot move {} into place", dest.display()))
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.with_context(|| format!("failed to write {}", dest.display()))
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExportFormat {
+    Npz,
+    Cameras,
+    Points,
+    Gaussians,
+}
+
+impl std::str::FromStr for ExportFormat {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Ok(match s.trim() {
+            "npz" => Self::Npz,
+            "cameras" => Self::Cameras,
+            "points" => Self::Points,
+            "gs_ply" | "gaussians" => Self::Gaussians,
+            other => anyhow::bail!("unknown export format `{other}` (npz | cameras | points | gs_ply)"),
+        })
+    }
+}
+
+/// Parses a comma list such as `npz,cameras`.
+pub fn parse_formats(list: &str) -> Result<Vec<ExportFormat>> {
+    let mut out = Vec::new();
+    for item in list.split(',').filter(|s| !s.trim().is_empty()) {
+        let f: ExportFormat = item.parse()?;
+        if !out.contains(&f) {
+            out.push(f);
+        }
+    }
+    anyhow::ensure!(!out.is_empty(), "--export needs at least one format");
+    Ok(out)
+}

@@ -214,3 +214,69 @@ kk = np.tile(np.array([[60.0, 0, 3.2], [0, 55.0, 2.4], [0, 0, 1]]), (n, 1, 1)).a
 ext = random_w2c(n).numpy()[:, :3, :].astype(np.float32)
 pts, _ = _depths_to_world_points_with_colors(depth, kk, ext, np.zeros((n, h, w, 3), np.uint8), None, 0.0)
 save("world_points.safetensors", {"depth": depth, "k": kk, "w2c": ext, "points": pts.reshape(n, h, w, 3)})
+
+# 7. Ray -> pose with more than 8000 inliers (the 95 % / randperm(keep_len)[:8000] refit path),
+# 2 views of 96x96 cells. Only the first 8 entries of each hypothesis randperm are kept (that is
+# all the solver reads); the subsample permutations are stored whole.
+from addict import Dict  # noqa: E402
+from depth_anything_3.model.da3 import DepthAnything3Net  # noqa: E402
+from depth_anything_3.utils.ray_utils import get_extrinsic_from_camray  # noqa: E402
+
+torch.manual_seed(1234)
+h, w = 96, 96
+rays, confs = [], []
+for view, (quat, centre, focal) in enumerate(
+    [([0.05, -0.1, 0.02, 0.99], [0.2, -0.1, 0.4], [1.3, 1.7]), ([-0.15, 0.2, 0.1, 0.95], [-1.0, 0.5, 0.3], [2.2, 2.0])]
+):
+    r = quat_to_mat(torch.tensor(quat, dtype=torch.float64))
+    ys, xs = torch.meshgrid(
+        -1 + (2 * torch.arange(h, dtype=torch.float64) + 1) / h,
+        -1 + (2 * torch.arange(w, dtype=torch.float64) + 1) / w,
+        indexing="ij",
+    )
+    d = torch.stack([xs / focal[0], ys / focal[1], torch.ones_like(xs)], -1) @ r.T * 0.8
+    o = torch.tensor(centre, dtype=torch.float64).expand(h, w, 3)
+    ray = torch.cat([d, o], -1)
+    bad = torch.rand(h, w) < 0.03
+    ray[..., :2][bad] += torch.randn(int(bad.sum()), 2, dtype=torch.float64) * 0.6
+    rays.append(ray)
+    confs.append(1.0 + torch.rand(h, w, dtype=torch.float64) * 2.0)
+ray = torch.stack(rays)[None].float()
+conf = torch.stack(confs)[None].float()
+calls = []
+original_randperm = torch.randperm
+
+
+def recording_randperm(*args, **kwargs):
+    out = original_randperm(*args, **kwargs)
+    calls.append(out)
+    return out
+
+
+state = torch.get_rng_state()
+torch.randperm = recording_randperm
+try:
+    c2w, focal, pp = get_extrinsic_from_camray(ray.clone(), conf.clone(), h, w)
+finally:
+    torch.randperm = original_randperm
+assert len(calls) == 102, f"expected 100 hypothesis + 2 subsample draws, got {len(calls)}"
+IMG_H, IMG_W = 168, 168
+torch.set_rng_state(state)
+stored = DepthAnything3Net._process_ray_pose_estimation(None, Dict(ray=ray.clone(), ray_conf=conf.clone()), IMG_H, IMG_W)
+save(
+    "raypose_large.safetensors",
+    {
+        "ray": ray,
+        "ray_conf": conf,
+        "image_hw": torch.tensor([IMG_H, IMG_W], dtype=torch.int64),
+        "sample_idx": torch.stack([c[:8] for c in calls[:100]]).int(),
+        "n_sample": torch.tensor([len(calls[0])], dtype=torch.int64),
+        "subsample0": calls[100].int(),
+        "subsample1": calls[101].int(),
+        "solver.c2w": c2w,
+        "solver.focal": focal,
+        "solver.pp": pp,
+        "extrinsics": stored.extrinsics,
+        "intrinsics": stored.intrinsics,
+    },
+)

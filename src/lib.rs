@@ -15,3 +15,4 @@ pub mod export;
 pub mod inputs;
 pub mod prediction;
 pub mod progress;
+pub mod bench;

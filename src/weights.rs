@@ -229,3 +229,46 @@ impl KeyRecorder {
         self.keys.lock().unwrap().clone()
     }
 }
+
+/// Backend that draws every tensor from N(0, std²) with a fixed seed: real-sized networks with random
+/// weights for benchmarks and memory checks (LayerNorm weights and LayerScale gammas stay near 1 so
+/// activations keep a sane range).
+pub struct RandomWeights {
+    pub seed: u64,
+    pub std: f64,
+    counter: std::sync::atomic::AtomicU64,
+}
+
+impl RandomWeights {
+    pub fn new(seed: u64, std: f64) -> Self {
+        Self { seed, std, counter: Default::default() }
+    }
+    pub fn var_builder(self, device: &Device) -> VarBuilder<'static> {
+        VarBuilder::from_backend(Box::new(self), DType::F32, device.clone())
+    }
+}
+
+impl SimpleBackend for RandomWeights {
+    fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        use rand::{rngs::StdRng, Rng, SeedableRng};
+        let k = self.counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let mut rng = StdRng::seed_from_u64(self.seed ^ k.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let n = s.elem_count();
+        let unit_like = name.ends_with("gamma") || (s.rank() == 1 && name.contains("norm") && name.ends_with("weight"));
+        let data: Vec<f32> = (0..n)
+            .map(|_| {
+                // Irwin-Hall approximation of a normal: cheap and good enough for timing runs.
+                let z: f64 = (0..4).map(|_| rng.random::<f64>()).sum::<f64>() - 2.0;
+                let v = z * self.std * 1.732;
+                if unit_like { 1.0 + v as f32 } else { v as f32 }
+            })
+            .collect();
+        Tensor::from_vec(data, s, dev)?.to_dtype(dtype)
+    }
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        Err(candle_core::Error::Msg(format!("RandomWeights: `{name}` requested without a shape")))
+    }
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}

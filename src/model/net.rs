@@ -57,6 +57,8 @@ pub struct NetOutput {
     pub gaussians_raw: Option<GsDptOutput>,
     /// metric scale applied by the nested model
     pub scale_factor: Option<f64>,
+    /// wall time per stage, in execution order
+    pub timings: Vec<(&'static str, std::time::Duration)>,
 }
 
 enum MainHead {
@@ -129,7 +131,14 @@ impl Da3Net {
             (Some(_), None) => bail!("this model has no camera encoder, so it cannot be conditioned on cameras"),
             (None, _) => None,
         };
+        let mut timings = Vec::new();
+        let mut clock = std::time::Instant::now();
+        let mut lap = |name: &'static str, timings: &mut Vec<_>| {
+            timings.push((name, clock.elapsed()));
+            clock = std::time::Instant::now();
+        };
         let bb = self.backbone.forward(images, cam_token.as_ref(), opts.strategy, trace.as_deref_mut())?;
+        lap("backbone", &mut timings);
         let feats: Vec<Tensor> = bb.layers.iter().map(|l| l.patches.clone()).collect();
 
         let mut rng = StdRng::seed_from_u64(opts.seed);
@@ -147,6 +156,7 @@ impl Da3Net {
                     reference_view: bb.reference_view,
                     gaussians_raw: None,
                     scale_factor: None,
+                    timings: Vec::new(),
                 }
             }
             MainHead::Single(head) => {
@@ -164,9 +174,11 @@ impl Da3Net {
                     reference_view: bb.reference_view,
                     gaussians_raw: None,
                     scale_factor: None,
+                    timings: Vec::new(),
                 }
             }
         };
+        lap("head", &mut timings);
 
         if opts.use_ray_pose {
             let (Some(ray), Some(rc)) = (&out.ray, &out.ray_conf) else {
@@ -183,11 +195,14 @@ impl Da3Net {
             out.cameras = Some(decode_pose_encoding(&pose_enc, h, w)?);
             out.pose_enc = Some(pose_enc);
         }
+        lap("pose", &mut timings);
 
         if opts.infer_gs {
             let Some(gs) = &self.gs_head else { bail!("this model has no Gaussian head (only DA3-GIANT models do)") };
             out.gaussians_raw = Some(gs.forward(&feats, images, ph, pw, h, w)?);
+            lap("gaussian head", &mut timings);
         }
+        out.timings = timings;
         Ok(out)
     }
 }
@@ -256,8 +271,17 @@ impl Da3Model {
                 out.depth_conf = c.depth_conf;
                 out.sky = m.sky;
                 out.scale_factor = Some(c.scale_factor as f64);
+                out.timings.extend(m.timings.iter().map(|(n, d)| (metric_stage_name(n), *d)));
                 Ok(out)
             }
         }
+    }
+}
+
+fn metric_stage_name(stage: &str) -> &'static str {
+    match stage {
+        "backbone" => "metric backbone",
+        "head" => "metric head",
+        _ => "metric other",
     }
 }

@@ -1,0 +1,277 @@
+//! The reconstruction pipeline: load the model, preprocess the views, run the network, post-process,
+//! export. Times every stage for the summary line.
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use nalgebra::{Matrix3, Matrix3x4, Matrix4};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::{Duration, Instant};
+
+use crate::export::{self, cameras::CameraFile, ExportFormat};
+use crate::geometry::extrinsics::normalize_extrinsics;
+use crate::geometry::umeyama::align_to_input_extrinsics;
+use crate::model::net::{Da3Model, NetOptions};
+use crate::model::ref_view::RefViewStrategy;
+use crate::prediction::Prediction;
+use crate::preprocess::{self, ResizeMethod};
+use crate::progress::Stage;
+use crate::weights::{resolve_model, StrictLoader};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ComputeDevice {
+    Cpu,
+    Cuda(usize),
+}
+
+impl FromStr for ComputeDevice {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "cpu" => Ok(Self::Cpu),
+            "cuda" => Ok(Self::Cuda(0)),
+            _ => match s.strip_prefix("cuda:").map(str::parse) {
+                Some(Ok(i)) => Ok(Self::Cuda(i)),
+                _ => bail!("unknown device `{s}` (cpu | cuda | cuda:N)"),
+            },
+        }
+    }
+}
+
+impl ComputeDevice {
+    pub fn candle(&self) -> Result<Device> {
+        match self {
+            Self::Cpu => Ok(Device::Cpu),
+            Self::Cuda(i) => Device::new_cuda(*i).with_context(|| {
+                format!("cannot open CUDA device {i} (build with `--features cuda` on a machine with the CUDA toolkit)")
+            }),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct ReconstructOptions {
+    pub process_res: usize,
+    pub method: ResizeMethod,
+    pub strategy: RefViewStrategy,
+    pub use_ray_pose: bool,
+    pub infer_gs: bool,
+    pub seed: u64,
+}
+
+impl Default for ReconstructOptions {
+    fn default() -> Self {
+        Self {
+            process_res: 504,
+            method: ResizeMethod::UpperBoundResize,
+            strategy: RefViewStrategy::SaddleBalanced,
+            use_ray_pose: false,
+            infer_gs: false,
+            seed: 0,
+        }
+    }
+}
+
+pub struct Engine {
+    pub model: Da3Model,
+    pub device: Device,
+    pub origin: String,
+    pub load_time: Duration,
+}
+
+#[derive(Debug, Default, Clone)]
+pub struct Timings {
+    pub stages: Vec<(&'static str, Duration)>,
+}
+
+impl Timings {
+    fn add(&mut self, name: &'static str, d: Duration) {
+        self.stages.push((name, d));
+    }
+}
+
+/// A finished reconstruction, ready to export.
+pub struct Run {
+    pub prediction: Prediction,
+    pub timings: Timings,
+}
+
+impl Engine {
+    /// Loads a model folder or HF repo id strictly (every tensor present, shaped right, and used).
+    pub fn load(spec: &str, device: ComputeDevice) -> Result<Self> {
+        let start = Instant::now();
+        let stage = Stage::start(format!("loading model {spec}"));
+        let files = resolve_model(spec)?;
+        let cfg = files.model_config()?;
+        let device = device.candle()?;
+        let loader = StrictLoader::new(&files.weights, DType::F32, &device)?;
+        let model = Da3Model::new(loader.vb.clone(), &cfg)
+            .with_context(|| format!("{} does not match the architecture of {}", files.weights.display(), files.config.display()))?;
+        loader.finish()?;
+        stage.finish();
+        Ok(Self { model, device, origin: files.origin, load_time: start.elapsed() })
+    }
+
+    /// Reads the images (with clear errors per file) and reconstructs them.
+    pub fn reconstruct_files(&self, paths: &[PathBuf], cameras: Option<&CameraFile>, opts: &ReconstructOptions) -> Result<Run> {
+        let t = Instant::now();
+        let images = paths.iter().map(|p| preprocess::load_rgb8(p)).collect::<Result<Vec<_>>>()?;
+        let names = crate::inputs::view_names(paths);
+        let mut run = self.reconstruct(&images, &names, cameras, opts)?;
+        run.timings.stages.insert(0, ("read", t.elapsed() - run.timings.stages.iter().map(|s| s.1).sum::<Duration>()));
+        Ok(run)
+    }
+
+    pub fn reconstruct(
+        &self,
+        images: &[image::RgbImage],
+        names: &[String],
+        cameras: Option<&CameraFile>,
+        opts: &ReconstructOptions,
+    ) -> Result<Run> {
+        if images.is_empty() {
+            bail!("no views to reconstruct");
+        }
+        let mut timings = Timings::default();
+        let t = Instant::now();
+        let given = cameras.map(|c| match_cameras(c, names, images)).transpose()?;
+        let given_k: Option<Vec<[[f64; 3]; 3]>> = given.as_ref().map(|g| g.iter().map(|(_, k)| to_rows3(k)).collect());
+        let pre = preprocess::preprocess(images, given_k.as_deref(), opts.process_res, opts.method)?;
+        let x = preprocess::to_normalized_tensor(&pre, &self.device)?.squeeze(0)?;
+        timings.add("preprocess", t.elapsed());
+
+        let condition = match (&given, &pre.intrinsics) {
+            (Some(g), Some(ks)) => {
+                let w2c4: Vec<Matrix4<f64>> = g.iter().map(|(e, _)| *e).collect();
+                let normed = normalize_extrinsics(&w2c4)?;
+                Some(normed.iter().zip(ks).map(|(e, k)| (top3x4(e), from_rows3(k))).collect::<Vec<_>>())
+            }
+            _ => None,
+        };
+        let net_opts = NetOptions {
+            strategy: opts.strategy,
+            use_ray_pose: opts.use_ray_pose,
+            infer_gs: opts.infer_gs,
+            seed: opts.seed,
+        };
+        let t = Instant::now();
+        let stage = Stage::start(format!("running the network on {} view(s) at {}x{}", images.len(), pre.width, pre.height));
+        let out = self.model.forward(&x, condition.as_deref(), &net_opts, None)?;
+        stage.finish();
+        debug_assert!(t.elapsed() >= out.timings.iter().map(|s| s.1).sum());
+        for (name, d) in &out.timings {
+            timings.add(name, *d);
+        }
+
+        let t = Instant::now();
+        let mut depth = out.depth;
+        let mut extrinsics = out.cameras.as_ref().map(|c| c.iter().map(|(e, _)| *e).collect::<Vec<_>>());
+        let mut intrinsics = out.cameras.as_ref().map(|c| c.iter().map(|(_, k)| *k).collect::<Vec<_>>());
+        if let (Some(g), Some(pred_e), Some(ks)) = (&given, &extrinsics, &pre.intrinsics) {
+            // The reference's API post-processing: user cameras win, the depth follows their scale.
+            let input: Vec<Matrix3x4<f64>> = g.iter().map(|(e, _)| top3x4(e)).collect();
+            let aligned = align_to_input_extrinsics(pred_e, &input, true)?;
+            depth = (depth / aligned.depth_divisor)?;
+            extrinsics = Some(aligned.extrinsics);
+            intrinsics = Some(ks.iter().map(from_rows3).collect());
+        }
+        let prediction = Prediction {
+            names: names.to_vec(),
+            height: pre.height,
+            width: pre.width,
+            images: pre.images_u8,
+            depth,
+            conf: out.depth_conf,
+            ray: out.ray,
+            ray_conf: out.ray_conf,
+            sky: out.sky,
+            extrinsics,
+            intrinsics,
+            gaussians: None,
+            reference_view: out.reference_view,
+            is_metric: self.model.is_metric(),
+        };
+        timings.add("postprocess", t.elapsed());
+        Ok(Run { prediction, timings })
+    }
+}
+
+/// Cameras for the inputs, by view name; each must describe the original image size.
+fn match_cameras(file: &CameraFile, names: &[String], images: &[image::RgbImage]) -> Result<Vec<(Matrix4<f64>, Matrix3<f64>)>> {
+    names
+        .iter()
+        .zip(images)
+        .map(|(name, im)| {
+            let c = file
+                .cameras
+                .iter()
+                .find(|c| &c.name == name)
+                .with_context(|| format!("the cameras file has no camera named `{name}`"))?;
+            if (c.width, c.height) != (im.width() as usize, im.height() as usize) {
+                bail!("camera `{name}` is for {}x{}, the image is {}x{}", c.width, c.height, im.width(), im.height());
+            }
+            let w2c = Matrix4::from_fn(|r, col| c.w2c[r][col]);
+            let k = Matrix3::new(c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0);
+            Ok((w2c, k))
+        })
+        .collect()
+}
+
+fn top3x4(m: &Matrix4<f64>) -> Matrix3x4<f64> {
+    m.fixed_view::<3, 4>(0, 0).into_owned()
+}
+
+fn to_rows3(k: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    [[k[(0, 0)], k[(0, 1)], k[(0, 2)]], [k[(1, 0)], k[(1, 1)], k[(1, 2)]], [k[(2, 0)], k[(2, 1)], k[(2, 2)]]]
+}
+
+fn from_rows3(k: &[[f64; 3]; 3]) -> Matrix3<f64> {
+    Matrix3::from_fn(|r, c| k[r][c])
+}
+
+impl Run {
+    /// Writes the requested formats into `out_dir`; returns the written paths.
+    pub fn export(&self, out_dir: &Path, formats: &[ExportFormat], seed: u64) -> Result<Vec<PathBuf>> {
+        let mut written = Vec::new();
+        for f in formats {
+            match f {
+                ExportFormat::Npz => {
+                    let p = out_dir.join("results.npz");
+                    export::npz::write_npz(&self.prediction, &p)?;
+                    written.push(p);
+                }
+                ExportFormat::Cameras => {
+                    let p = out_dir.join("cameras.json");
+                    export::cameras::write_cameras(&export::cameras::cameras_of(&self.prediction)?, &p)?;
+                    written.push(p);
+                }
+                ExportFormat::Points => {
+                    let p = out_dir.join("points.ply");
+                    let opts = export::points::PointsOptions { seed, ..Default::default() };
+                    let pts = export::points::colored_points(&self.prediction, &opts)?;
+                    export::points::write_points_ply(&pts, &p)?;
+                    written.push(p);
+                }
+                ExportFormat::Gaussians => bail!("gs_ply export is not available yet"),
+            }
+        }
+        Ok(written)
+    }
+
+    /// One line: views, resolution, time per stage.
+    pub fn summary(&self) -> String {
+        let p = &self.prediction;
+        let total: Duration = self.timings.stages.iter().map(|s| s.1).sum();
+        let stages: Vec<String> =
+            self.timings.stages.iter().map(|(n, d)| format!("{n} {:.2}s", d.as_secs_f64())).collect();
+        format!(
+            "reconstructed {} view(s) at {}x{} in {:.2}s ({}); reference view {}",
+            p.names.len(),
+            p.width,
+            p.height,
+            total.as_secs_f64(),
+            stages.join(", "),
+            p.names.get(p.reference_view).map(String::as_str).unwrap_or("?")
+        )
+    }
+}

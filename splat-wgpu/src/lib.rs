@@ -4,10 +4,12 @@
 //! Conventions (gsplat's): OpenCV camera axes, pixel centres at +0.5, `w2c` row-major; Gaussians with
 //! linear scales, activated opacities, unnormalised wxyz quaternions and SH coefficients `[N, K, 3]`.
 pub mod cpu;
+pub mod gpu;
 pub mod math;
 pub mod real;
 pub mod sh;
 pub mod types;
 
 pub use real::Real;
+pub use gpu::Renderer;
 pub use types::*;

@@ -1,0 +1,225 @@
+//! Adapter selection, device, pipelines and small buffer/dispatch helpers.
+use anyhow::{anyhow, bail, Context as _, Result};
+use wgpu::util::DeviceExt;
+
+/// Environment variable that picks an adapter: a case-insensitive substring of the adapter's name or of its
+/// backend ("vulkan", "gl", "metal", "dx12").
+pub const ADAPTER_ENV: &str = "SPLAT_WGPU_ADAPTER";
+/// Set to 1 to ignore native float atomics and use the compare-and-swap loop (for testing that path).
+pub const NO_FLOAT_ATOMICS_ENV: &str = "SPLAT_WGPU_NO_FLOAT_ATOMICS";
+
+pub struct Pipelines {
+    pub project_fwd: wgpu::ComputePipeline,
+    pub sort_count: wgpu::ComputePipeline,
+    pub sort_scatter: wgpu::ComputePipeline,
+    pub scan_block: wgpu::ComputePipeline,
+    pub scan_add: wgpu::ComputePipeline,
+    pub band_count: wgpu::ComputePipeline,
+    pub map_isect: wgpu::ComputePipeline,
+    pub tile_ranges: wgpu::ComputePipeline,
+    pub raster: wgpu::ComputePipeline,
+    pub raster_bwd: wgpu::ComputePipeline,
+    pub project_bwd: wgpu::ComputePipeline,
+}
+
+pub struct Context {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub native_float_atomics: bool,
+    pub max_binding: u64,
+    pub pipes: Pipelines,
+}
+
+fn describe(a: &wgpu::Adapter) -> String {
+    let i = a.get_info();
+    format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type)
+}
+
+fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
+    let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+    let install_hint = "no usable GPU adapter was found. On a machine without a GPU install Mesa's software Vulkan \
+                        driver (Debian/Ubuntu: `apt-get install libvulkan1 mesa-vulkan-drivers`), or use the CPU \
+                        reference in splat_wgpu::cpu";
+    if adapters.is_empty() {
+        bail!("{install_hint}");
+    }
+    if let Ok(want) = std::env::var(ADAPTER_ENV) {
+        let w = want.to_lowercase();
+        let names: Vec<String> = adapters.iter().map(describe).collect();
+        return adapters
+            .into_iter()
+            .find(|a| {
+                let i = a.get_info();
+                i.name.to_lowercase().contains(&w) || format!("{:?}", i.backend).to_lowercase().contains(&w)
+            })
+            .ok_or_else(|| anyhow!("{ADAPTER_ENV}={want:?} matches no adapter; available: {}", names.join("; ")));
+    }
+    // Prefer real GPUs, then anything that is not the GL fallback (no float atomics, slower), in that order.
+    let rank = |a: &wgpu::Adapter| {
+        let i = a.get_info();
+        let dev = match i.device_type {
+            wgpu::DeviceType::DiscreteGpu => 0,
+            wgpu::DeviceType::IntegratedGpu => 1,
+            wgpu::DeviceType::VirtualGpu => 2,
+            wgpu::DeviceType::Cpu => 3,
+            wgpu::DeviceType::Other => 4,
+        };
+        (i.backend == wgpu::Backend::Gl, dev)
+    };
+    let mut adapters = adapters;
+    adapters.sort_by_key(rank);
+    adapters.into_iter().next().ok_or_else(|| anyhow!("{install_hint}"))
+}
+
+impl Context {
+    pub fn new() -> Result<Self> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = pick_adapter(&instance)?;
+        let info = adapter.get_info();
+        let no_atomics = std::env::var(NO_FLOAT_ATOMICS_ENV).map(|v| v == "1").unwrap_or(false);
+        let native = !no_atomics && adapter.features().contains(wgpu::Features::SHADER_FLOAT32_ATOMIC);
+        let alim = adapter.limits();
+        // WebGPU defaults, except that bigger buffers are taken when the adapter offers them.
+        let limits = wgpu::Limits {
+            max_storage_buffer_binding_size: alim.max_storage_buffer_binding_size,
+            max_buffer_size: alim.max_buffer_size,
+            ..wgpu::Limits::default()
+        };
+        let features = if native { wgpu::Features::SHADER_FLOAT32_ATOMIC } else { wgpu::Features::empty() };
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("splat-wgpu"),
+            required_features: features,
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .with_context(|| format!("requesting a device from adapter {}", info.name))?;
+        let max_binding = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let pipes = build_pipelines(&device, native);
+        Ok(Self { device, queue, info, native_float_atomics: native, max_binding, pipes })
+    }
+
+    pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(16).div_ceil(4) * 4,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    pub fn storage_init(&self, label: &str, data: &[u8]) -> wgpu::Buffer {
+        if data.len() < 16 {
+            let mut v = data.to_vec();
+            v.resize(16, 0);
+            return self.storage_init(label, &v);
+        }
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents: data,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+        })
+    }
+
+    pub fn uniform<T: bytemuck::Pod>(&self, v: &T) -> wgpu::Buffer {
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("uniform"),
+            contents: bytemuck::bytes_of(v),
+            usage: wgpu::BufferUsages::UNIFORM,
+        })
+    }
+
+    pub fn bind(&self, pipe: &wgpu::ComputePipeline, entries: &[(u32, &wgpu::Buffer)]) -> wgpu::BindGroup {
+        let layout = pipe.get_bind_group_layout(0);
+        let e: Vec<wgpu::BindGroupEntry> =
+            entries.iter().map(|(b, buf)| wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() }).collect();
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &layout, entries: &e })
+    }
+
+    /// Dispatches `groups` workgroups, folded into 2D when over the per-dimension limit.
+    pub fn dispatch(&self, enc: &mut wgpu::CommandEncoder, pipe: &wgpu::ComputePipeline, bg: &wgpu::BindGroup, groups: u32) {
+        if groups == 0 {
+            return;
+        }
+        let x = groups.min(65535);
+        let y = groups.div_ceil(x);
+        self.dispatch_xy(enc, pipe, bg, x, y);
+    }
+
+    pub fn dispatch_xy(&self, enc: &mut wgpu::CommandEncoder, pipe: &wgpu::ComputePipeline, bg: &wgpu::BindGroup, x: u32, y: u32) {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+        pass.set_pipeline(pipe);
+        pass.set_bind_group(0, bg, &[]);
+        pass.dispatch_workgroups(x, y, 1);
+    }
+
+    pub fn encoder(&self) -> wgpu::CommandEncoder {
+        self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+    }
+
+    /// Copies `bytes` bytes from `src` at `offset` back to the host (waits for the GPU).
+    pub fn read(&self, src: &wgpu::Buffer, offset: u64, bytes: u64) -> Result<Vec<u8>> {
+        let size = bytes.div_ceil(4) * 4;
+        if size == 0 {
+            return Ok(Vec::new());
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.encoder();
+        enc.copy_buffer_to_buffer(src, offset, &staging, 0, size);
+        self.queue.submit([enc.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| anyhow!("waiting for the GPU: {e}"))?;
+        rx.recv().map_err(|_| anyhow!("GPU readback never completed"))?.map_err(|e| anyhow!("mapping a readback buffer: {e}"))?;
+        let data = staging.get_mapped_range(..).map_err(|e| anyhow!("reading a mapped buffer: {e:?}"))?.to_vec();
+        staging.unmap();
+        Ok(data[..bytes as usize].to_vec())
+    }
+}
+
+fn build_pipelines(device: &wgpu::Device, native: bool) -> Pipelines {
+    let common = include_str!("shaders/common.wgsl");
+    let module = |label: &str, src: &str| {
+        device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(label), source: wgpu::ShaderSource::Wgsl(src.into()) })
+    };
+    let pipe = |m: &wgpu::ShaderModule, entry: &str| {
+        device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(entry),
+            layout: None,
+            module: m,
+            entry_point: Some(entry),
+            compilation_options: Default::default(),
+            cache: None,
+        })
+    };
+    let with_common = |s: &str| format!("{common}\n{s}");
+    let project = include_str!("shaders/project.wgsl");
+    let pf = module("project_fwd", &format!("{common}\n{project}\n{}", include_str!("shaders/project_fwd.wgsl")));
+    let sort = module("sort", include_str!("shaders/sort.wgsl"));
+    let scan = module("scan", include_str!("shaders/scan.wgsl"));
+    let bin = module("bin", &with_common(include_str!("shaders/bin.wgsl")));
+    let raster = module("raster", &with_common(include_str!("shaders/raster.wgsl")));
+    let atomics = if native { include_str!("shaders/atomic_native.wgsl") } else { include_str!("shaders/atomic_cas.wgsl") };
+    let rb = module("raster_bwd", &format!("{}\n{}\n{}", common, include_str!("shaders/raster_bwd.wgsl"), atomics));
+    let pb = module("project_bwd", &format!("{common}\n{project}\n{}", include_str!("shaders/project_bwd.wgsl")));
+    Pipelines {
+        project_fwd: pipe(&pf, "main"),
+        sort_count: pipe(&sort, "sort_count"),
+        sort_scatter: pipe(&sort, "sort_scatter"),
+        scan_block: pipe(&scan, "scan_block"),
+        scan_add: pipe(&scan, "scan_add"),
+        band_count: pipe(&bin, "band_count"),
+        map_isect: pipe(&bin, "map_isect"),
+        tile_ranges: pipe(&bin, "tile_ranges"),
+        raster: pipe(&raster, "main"),
+        raster_bwd: pipe(&rb, "main"),
+        project_bwd: pipe(&pb, "main"),
+    }
+}

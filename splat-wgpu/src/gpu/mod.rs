@@ -1,0 +1,41 @@
+//! The wgpu renderer.
+mod context;
+mod render;
+
+pub use context::{ADAPTER_ENV, NO_FLOAT_ATOMICS_ENV};
+
+use crate::types::{Camera, Gaussians, Gradients, OutputGrads, RenderOptions, RenderOutput};
+use anyhow::Result;
+
+/// A headless GPU renderer (any wgpu backend; Mesa's lavapipe on CPU-only machines).
+pub struct Renderer {
+    ctx: context::Context,
+}
+
+impl Renderer {
+    /// Picks an adapter (`SPLAT_WGPU_ADAPTER` = substring of its name or backend, else the best one) and
+    /// builds the pipelines. Fails with an installation hint when there is no adapter.
+    pub fn new() -> Result<Self> {
+        Ok(Self { ctx: context::Context::new()? })
+    }
+
+    /// "name (backend)" of the adapter in use.
+    pub fn adapter_name(&self) -> String {
+        format!("{} ({:?}, {:?})", self.ctx.info.name, self.ctx.info.backend, self.ctx.info.device_type)
+    }
+
+    /// Whether the backward pass uses native float atomics (else a compare-and-swap loop).
+    pub fn native_float_atomics(&self) -> bool {
+        self.ctx.native_float_atomics
+    }
+
+    pub fn render(&self, g: &Gaussians, cam: &Camera, opts: &RenderOptions) -> Result<RenderOutput> {
+        Ok(self.ctx.run(g, cam, opts, None)?.0)
+    }
+
+    /// Renders and back-propagates `grad_out` (the gradient of a scalar loss with respect to the outputs).
+    pub fn render_backward(&self, g: &Gaussians, cam: &Camera, opts: &RenderOptions, grad_out: &OutputGrads) -> Result<(RenderOutput, Gradients)> {
+        let (out, grads) = self.ctx.run(g, cam, opts, Some(grad_out))?;
+        Ok((out, grads.expect("backward requested")))
+    }
+}

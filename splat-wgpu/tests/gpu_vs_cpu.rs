@@ -1,0 +1,129 @@
+//! The WGSL pipeline against the CPU reference (f32), forward and backward, on random scenes.
+mod common;
+use common::{camera, out_grads, scene, Rng};
+use splat_wgpu::{cpu, Camera, Gaussians, Gradients, RenderOptions, RenderOutput, Renderer};
+use std::sync::OnceLock;
+
+fn renderer() -> &'static Renderer {
+    static R: OnceLock<Renderer> = OnceLock::new();
+    R.get_or_init(|| {
+        let r = Renderer::new().expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)");
+        eprintln!("adapter: {} (native float atomics: {})", r.adapter_name(), r.native_float_atomics());
+        r
+    })
+}
+
+fn max_abs_diff(a: &RenderOutput, b: &RenderOutput) -> (f32, f32, f32) {
+    let mut e = (0f32, 0f32, 0f32);
+    for i in 0..a.alpha.len() {
+        for c in 0..3 {
+            e.0 = e.0.max((a.rgb[i][c] - b.rgb[i][c]).abs());
+        }
+        e.1 = e.1.max((a.alpha[i] - b.alpha[i]).abs());
+        e.2 = e.2.max((a.depth[i] - b.depth[i]).abs());
+    }
+    e
+}
+
+fn check_forward(g: &Gaussians, cam: &Camera, o: &RenderOptions, label: &str) -> RenderOutput {
+    let gpu = renderer().render(g, cam, o).unwrap();
+    let cpu = cpu::render(g, cam, o).unwrap();
+    let (ec, ea, ed) = max_abs_diff(&gpu, &cpu);
+    let covered = cpu.alpha.iter().filter(|&&a| a > 0.01).count();
+    eprintln!("{label}: max |gpu - cpu| rgb {ec:.2e} alpha {ea:.2e} depth-sum {ed:.2e}; {covered}/{} pixels covered", cpu.alpha.len());
+    assert!(covered > cpu.alpha.len() / 4, "{label}: scene covers too little of the image to test anything");
+    assert!(ec <= 1e-5 && ea <= 1e-5, "{label}: forward differs: rgb {ec} alpha {ea}");
+    // The depth sum is z-weighted (z up to 6): hold it to the same relative precision.
+    assert!(ed <= 1e-5 * 8.0, "{label}: depth differs by {ed}");
+    gpu
+}
+
+/// Max over elements of |a - b| / (|b| + floor * max|b|) within a gradient group: relative error, with an
+/// absolute floor for entries that are tiny compared with the group (f32 accumulation over many pixels
+/// leaves those with cancellation noise; the CPU reference in f32 shows the same noise against f64).
+fn grad_rel_err(a: &[f32], b: &[f32], floor: f32) -> f32 {
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+    a.iter().zip(b).map(|(x, y)| (x - y).abs() / (y.abs() + floor * scale + 1e-20)).fold(0f32, f32::max)
+}
+
+/// ||a - b|| / ||b||.
+fn norm_rel_err(a: &[f32], b: &[f32]) -> f64 {
+    let d: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+    let n: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (d / n).sqrt()
+}
+
+fn flat<const K: usize>(v: &[[f32; K]]) -> Vec<f32> {
+    v.iter().flatten().copied().collect()
+}
+
+fn check_backward(g: &Gaussians, cam: &Camera, o: &RenderOptions, seed: u64, label: &str) {
+    let mut rng = Rng::new(seed ^ 0xabc);
+    let go = out_grads::<f32>(&mut rng, (cam.width * cam.height) as usize);
+    let (_, gg) = renderer().render_backward(g, cam, o, &go).unwrap();
+    // The oracle runs in f64 so that its own rounding does not count against the GPU.
+    let go64 = splat_wgpu::OutputGradsOf::<f64> {
+        rgb: go.rgb.iter().map(|v| v.map(|x| x as f64)).collect(),
+        alpha: go.alpha.iter().map(|&x| x as f64).collect(),
+        depth: go.depth.iter().map(|&x| x as f64).collect(),
+    };
+    let (_, c64) = cpu::render_backward(&g.cast::<f64>(), &cam.cast::<f64>(), o, &go64).unwrap();
+    let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let f3 = |v: &[[f64; 3]]| v.iter().flatten().map(|&x| x as f32).collect::<Vec<f32>>();
+    let cg = Gradients {
+        means: c64.means.iter().map(|v| v.map(|x| x as f32)).collect(),
+        quats_wxyz: c64.quats_wxyz.iter().map(|v| v.map(|x| x as f32)).collect(),
+        scales: c64.scales.iter().map(|v| v.map(|x| x as f32)).collect(),
+        opacities: f(&c64.opacities),
+        sh: c64.sh.iter().map(|v| v.map(|x| x as f32)).collect(),
+        w2c: c64.w2c.map(|r| r.map(|x| x as f32)),
+    };
+    let _ = f3;
+    let (_, c32) = cpu::render_backward(g, cam, o, &go).unwrap();
+    let groups: [(&str, Vec<f32>, Vec<f32>, Vec<f32>); 6] = [
+        ("means", flat(&gg.means), flat(&cg.means), flat(&c32.means)),
+        ("quats", flat(&gg.quats_wxyz), flat(&cg.quats_wxyz), flat(&c32.quats_wxyz)),
+        ("scales", flat(&gg.scales), flat(&cg.scales), flat(&c32.scales)),
+        ("opacities", gg.opacities.clone(), cg.opacities.clone(), c32.opacities.clone()),
+        ("sh", flat(&gg.sh), flat(&cg.sh), flat(&c32.sh)),
+        ("w2c", flat(&gg.w2c[..3]), flat(&cg.w2c[..3]), flat(&c32.w2c[..3])),
+    ];
+    for (name, a, b, c) in &groups {
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "{label}: {name} gradients are all zero");
+        let e = grad_rel_err(a, b, 1e-2);
+        let e_tight = grad_rel_err(a, b, 1e-3);
+        let e32 = grad_rel_err(c, b, 1e-3);
+        let en = norm_rel_err(a, b);
+        eprintln!(
+            "{label}: {name:<9} max rel err {e:.2e} (floor 1e-3: {e_tight:.2e}; CPU f32 vs f64 floor 1e-3: {e32:.2e}), norm rel {en:.2e}, max |grad| {scale:.3e}"
+        );
+        assert!(en <= 1e-5, "{label}: {name} gradients differ (norm rel {en})");
+        assert!(e <= 1e-4, "{label}: {name} gradients differ (rel {e})");
+    }
+    let _: &Gradients = &gg;
+}
+
+fn scene_for(seed: u64, n: usize, degree: u32, w: u32, h: u32, max_op: f32) -> (Gaussians, Camera) {
+    let mut rng = Rng::new(seed);
+    let cam = camera(&mut rng, w, h);
+    (scene(&mut rng, n, degree, max_op, true), cam)
+}
+
+#[test]
+fn forward_matches_cpu_reference() {
+    for (seed, deg, aa) in [(11u64, 3u32, false), (12, 0, true), (13, 1, false)] {
+        let (g, cam) = scene_for(seed, 300, deg, 97, 71, 1.0);
+        let o = RenderOptions { background: [0.1, 0.3, 0.7], antialiased: aa, ..Default::default() };
+        check_forward(&g, &cam, &o, &format!("seed {seed} deg {deg} aa {aa}"));
+    }
+}
+
+#[test]
+fn backward_matches_cpu_reference() {
+    for (seed, deg, aa) in [(21u64, 3u32, false), (22, 1, true)] {
+        let (g, cam) = scene_for(seed, 200, deg, 80, 56, 1.0);
+        let o = RenderOptions { background: [0.6, 0.2, 0.4], antialiased: aa, ..Default::default() };
+        check_backward(&g, &cam, &o, seed, &format!("seed {seed} deg {deg} aa {aa}"));
+    }
+}

@@ -280,3 +280,13 @@ save(
         "intrinsics": stored.intrinsics,
     },
 )
+
+# 8. torch's unstable CPU argsort (descending) on tie-heavy keys: the port reproduces its order.
+torch.manual_seed(99)
+sort_fx = {}
+for name, n, levels in (("a", 6000, 5), ("b", 700, 2), ("c", 40, 3), ("d", 3000, 2000)):
+    keys = (torch.rand(n) * levels).floor() / levels
+    keys[:: 97] = 0.0
+    sort_fx[f"{name}.keys"] = keys
+    sort_fx[f"{name}.argsort"] = torch.argsort(keys, descending=True).int()
+save("torch_sort.safetensors", sort_fx)

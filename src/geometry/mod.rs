@@ -10,6 +10,7 @@
 //! - [`ray_pose`] + [`sampler`]: the ray-map → camera RANSAC solver and its random sources.
 //! - [`umeyama`] (+ [`numpy_rng`]): Sim(3) pose alignment and the API's input-pose post-processing.
 //! - [`sh_rotation`]: SH rotation matrices for degree <= 2 (e3nn conventions).
+//! - [`torch_sort`]: torch's CPU `argsort(descending=True)`, tie order included.
 
 pub mod extrinsics;
 pub mod numpy_rng;
@@ -18,6 +19,7 @@ pub mod ray_pose;
 pub mod rotation;
 pub mod sampler;
 pub mod sh_rotation;
+pub mod torch_sort;
 pub mod umeyama;
 
 pub use extrinsics::{depth_to_world_points, normalize_extrinsics};

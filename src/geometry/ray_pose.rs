@@ -14,11 +14,12 @@
 //! 5. focal = 1/(L₀₀, L₁₁), principal point = (L₂₀, L₂₁) + 1 (NDC, image side = 2);
 //!    t = Σ w·origin / Σ w.
 //!
-//! Sorting: the reference uses torch's unstable `argsort`; equal weights may be ordered
-//! differently here (this port sorts stably), which only matters for exactly tied weights.
+//! Sorting reproduces torch's unstable CPU `argsort` (see [`super::torch_sort`]), so tied
+//! weights are ordered as in the reference.
 
 use super::rotation::{affine_inverse, compose, to_homogeneous, top_3x4};
 use super::sampler::RansacSampler;
+use super::torch_sort::argsort_descending;
 use anyhow::{bail, ensure, Result};
 use nalgebra::{Matrix3, Matrix3x4, Matrix4, SMatrix, SymmetricEigen, Vector3};
 use rayon::prelude::*;
@@ -148,7 +149,7 @@ pub fn solve_ray_pose(
     let cells = Cells::new(ray, conf, h, w)?;
 
     let n_sample = candidate_count(n);
-    let candidates = sorted_by_weight_desc(&cells.weight, (0..n).collect());
+    let candidates = argsort_descending(&cells.weight);
     let candidates = &candidates[..n_sample];
     for (r, row) in table.iter().enumerate() {
         ensure!(
@@ -175,7 +176,8 @@ pub fn solve_ray_pose(
         "ray pose: best hypothesis has {} inliers, at least 4 are needed",
         inliers.len()
     );
-    let mut refit = sorted_by_weight_desc(&cells.weight, inliers);
+    let inlier_weights: Vec<f64> = inliers.iter().map(|&i| cells.weight[i]).collect();
+    let mut refit: Vec<usize> = argsort_descending(&inlier_weights).into_iter().map(|k| inliers[k]).collect();
     if refit.len() > MAX_REFIT_INLIERS {
         let keep = MAX_REFIT_INLIERS.max((refit.len() as f64 * 0.95) as usize);
         refit.truncate(keep);
@@ -306,12 +308,6 @@ impl Cells {
     fn score(&self, hm: &Matrix3<f64>) -> f64 {
         (0..self.src.len()).filter(|&i| self.is_inlier(hm, i)).map(|i| self.weight[i]).sum()
     }
-}
-
-/// Indices sorted by descending weight (stable).
-fn sorted_by_weight_desc(weight: &[f64], mut idx: Vec<usize>) -> Vec<usize> {
-    idx.sort_by(|&a, &b| weight[b].total_cmp(&weight[a]));
-    idx
 }
 
 /// torch.sign: −1, 0 or +1.

@@ -2,7 +2,7 @@
 //! export. Times every stage for the summary line.
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
+use candle_core::Device;
 use nalgebra::{Matrix3, Matrix3x4, Matrix4};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -16,7 +16,6 @@ use crate::model::ref_view::RefViewStrategy;
 use crate::prediction::Prediction;
 use crate::preprocess::{self, ResizeMethod};
 use crate::progress::Stage;
-use crate::weights::{resolve_model, StrictLoader};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ComputeDevice {
@@ -101,15 +100,10 @@ impl Engine {
     pub fn load(spec: &str, device: ComputeDevice) -> Result<Self> {
         let start = Instant::now();
         let stage = Stage::start(format!("loading model {spec}"));
-        let files = resolve_model(spec)?;
-        let cfg = files.model_config()?;
         let device = device.candle()?;
-        let loader = StrictLoader::new(&files.weights, DType::F32, &device)?;
-        let model = Da3Model::new(loader.vb.clone(), &cfg)
-            .with_context(|| format!("{} does not match the architecture of {}", files.weights.display(), files.config.display()))?;
-        loader.finish()?;
+        let model = Da3Model::load(spec, &device)?;
         stage.finish();
-        Ok(Self { model, device, origin: files.origin, load_time: start.elapsed() })
+        Ok(Self { model, device, origin: spec.to_string(), load_time: start.elapsed() })
     }
 
     /// Reads the images (with clear errors per file) and reconstructs them.

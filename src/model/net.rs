@@ -231,6 +231,19 @@ impl Da3Model {
         })
     }
 
+    /// Loads a model folder or HF repo id strictly: every tensor present, shaped as the architecture
+    /// of its config.json needs, and used.
+    pub fn load(spec: &str, device: &candle_core::Device) -> Result<Self> {
+        let files = crate::weights::resolve_model(spec)?;
+        let cfg = files.model_config()?;
+        let loader = crate::weights::StrictLoader::new(&files.weights, DType::F32, device)?;
+        let model = Self::new(loader.vb.clone(), &cfg).with_context(|| {
+            format!("{} does not match the architecture in {}", files.weights.display(), files.config.display())
+        })?;
+        loader.finish()?;
+        Ok(model)
+    }
+
     pub fn main_net(&self) -> &Da3Net {
         match self {
             Da3Model::Single(n) => n,

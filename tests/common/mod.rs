@@ -1,0 +1,66 @@
+//! Shared helpers of the parity tests: reference traces recorded by scripts/make_da3_fixtures.py.
+#![allow(dead_code)]
+
+use anyhow::{ensure, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+pub fn fixture_dir(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures").join(rel)
+}
+
+/// The named tensors of one reference trace file.
+pub struct Trace {
+    pub name: String,
+    pub tensors: HashMap<String, Tensor>,
+}
+
+impl Trace {
+    pub fn load(rel: &str) -> Result<Self> {
+        let path = fixture_dir(rel);
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu)
+            .with_context(|| format!("cannot read the reference trace {}", path.display()))?;
+        Ok(Self { name: rel.to_string(), tensors: tensors.into_iter().collect() })
+    }
+
+    pub fn get(&self, key: &str) -> Result<Tensor> {
+        self.tensors.get(key).cloned().with_context(|| format!("{}: trace has no `{key}`", self.name))
+    }
+
+    pub fn has(&self, key: &str) -> bool {
+        self.tensors.contains_key(key)
+    }
+
+    pub fn index(&self, key: &str) -> Result<usize> {
+        let t = self.get(key)?.flatten_all()?.to_dtype(DType::I64)?.to_vec1::<i64>()?;
+        ensure!(t.len() == 1, "{}: `{key}` is not a scalar", self.name);
+        Ok(t[0] as usize)
+    }
+}
+
+pub fn host(t: &Tensor) -> Vec<f32> {
+    t.to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+/// Max |a - b| relative to the reference tensor's max magnitude; the element counts must agree
+/// (leading batch axes of 1 are ignored by flattening).
+pub fn rel_err(ours: &Tensor, reference: &Tensor) -> f32 {
+    assert_eq!(ours.elem_count(), reference.elem_count(), "element count: ours {:?}, reference {:?}", ours.dims(), reference.dims());
+    let (a, b) = (host(ours), host(reference));
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+    a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+}
+
+pub fn assert_close(what: &str, ours: &Tensor, reference: &Tensor, tol: f32) -> f32 {
+    let e = rel_err(ours, reference);
+    assert!(e <= tol, "{what}: relative error {e:.3e} > {tol:.0e}");
+    e
+}
+
+pub fn assert_slices_close(what: &str, ours: &[f64], reference: &[f64], tol: f64) {
+    assert_eq!(ours.len(), reference.len(), "{what}: length");
+    let scale = reference.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-6);
+    let e = ours.iter().zip(reference).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / scale;
+    assert!(e <= tol, "{what}: relative error {e:.3e} > {tol:.0e}");
+}

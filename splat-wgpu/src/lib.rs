@@ -11,5 +11,5 @@ pub mod sh;
 pub mod types;
 
 pub use real::Real;
-pub use gpu::Renderer;
+pub use gpu::{Renderer, RendererConfig};
 pub use types::*;

@@ -29,6 +29,8 @@ pub struct Context {
     pub native_float_atomics: bool,
     pub max_binding: u64,
     pub pipes: Pipelines,
+    /// (band passes, upload chunks, intersections) of the latest render, for tests and benchmarks.
+    pub last_stats: std::sync::Mutex<(u32, u32, u64)>,
 }
 
 fn describe(a: &wgpu::Adapter) -> String {
@@ -36,7 +38,7 @@ fn describe(a: &wgpu::Adapter) -> String {
     format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type)
 }
 
-fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
+fn pick_adapter(instance: &wgpu::Instance, want: Option<&str>) -> Result<wgpu::Adapter> {
     let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
     let install_hint = "no usable GPU adapter was found. On a machine without a GPU install Mesa's software Vulkan \
                         driver (Debian/Ubuntu: `apt-get install libvulkan1 mesa-vulkan-drivers`), or use the CPU \
@@ -44,7 +46,7 @@ fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
     if adapters.is_empty() {
         bail!("{install_hint}");
     }
-    if let Ok(want) = std::env::var(ADAPTER_ENV) {
+    if let Some(want) = want {
         let w = want.to_lowercase();
         let names: Vec<String> = adapters.iter().map(describe).collect();
         return adapters
@@ -53,7 +55,7 @@ fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
                 let i = a.get_info();
                 i.name.to_lowercase().contains(&w) || format!("{:?}", i.backend).to_lowercase().contains(&w)
             })
-            .ok_or_else(|| anyhow!("{ADAPTER_ENV}={want:?} matches no adapter; available: {}", names.join("; ")));
+            .ok_or_else(|| anyhow!("adapter {want:?} (from {ADAPTER_ENV} or RendererConfig) matches no adapter; available: {}", names.join("; ")));
     }
     // Prefer real GPUs, then anything that is not the GL fallback (no float atomics, slower), in that order.
     let rank = |a: &wgpu::Adapter| {
@@ -72,12 +74,24 @@ fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
     adapters.into_iter().next().ok_or_else(|| anyhow!("{install_hint}"))
 }
 
+/// How to set up a [`crate::Renderer`].
+#[derive(Clone, Debug, Default)]
+pub struct RendererConfig {
+    /// Substring of the adapter's name or backend; None reads `SPLAT_WGPU_ADAPTER`, else picks the best.
+    pub adapter: Option<String>,
+    /// Never use native float atomics (the backward pass then uses a compare-and-swap loop).
+    pub disable_float_atomics: bool,
+    /// Pretend the device's storage-buffer binding limit is this many bytes (testing the splitting paths).
+    pub max_binding_bytes: Option<u64>,
+}
+
 impl Context {
-    pub fn new() -> Result<Self> {
+    pub fn new(cfg: &RendererConfig) -> Result<Self> {
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-        let adapter = pick_adapter(&instance)?;
+        let want = cfg.adapter.clone().or_else(|| std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty()));
+        let adapter = pick_adapter(&instance, want.as_deref())?;
         let info = adapter.get_info();
-        let no_atomics = std::env::var(NO_FLOAT_ATOMICS_ENV).map(|v| v == "1").unwrap_or(false);
+        let no_atomics = cfg.disable_float_atomics || std::env::var(NO_FLOAT_ATOMICS_ENV).map(|v| v == "1").unwrap_or(false);
         let native = !no_atomics && adapter.features().contains(wgpu::Features::SHADER_FLOAT32_ATOMIC);
         let alim = adapter.limits();
         // WebGPU defaults, except that bigger buffers are taken when the adapter offers them.
@@ -94,9 +108,12 @@ impl Context {
             ..Default::default()
         }))
         .with_context(|| format!("requesting a device from adapter {}", info.name))?;
-        let max_binding = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let mut max_binding = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        if let Some(b) = cfg.max_binding_bytes {
+            max_binding = max_binding.min(b.max(4096));
+        }
         let pipes = build_pipelines(&device, native);
-        Ok(Self { device, queue, info, native_float_atomics: native, max_binding, pipes })
+        Ok(Self { device, queue, info, native_float_atomics: native, max_binding, pipes, last_stats: Default::default() })
     }
 
     pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {

@@ -2,7 +2,7 @@
 mod context;
 mod render;
 
-pub use context::{ADAPTER_ENV, NO_FLOAT_ATOMICS_ENV};
+pub use context::{RendererConfig, ADAPTER_ENV, NO_FLOAT_ATOMICS_ENV};
 
 use crate::types::{Camera, Gaussians, Gradients, OutputGrads, RenderOptions, RenderOutput};
 use anyhow::Result;
@@ -16,7 +16,11 @@ impl Renderer {
     /// Picks an adapter (`SPLAT_WGPU_ADAPTER` = substring of its name or backend, else the best one) and
     /// builds the pipelines. Fails with an installation hint when there is no adapter.
     pub fn new() -> Result<Self> {
-        Ok(Self { ctx: context::Context::new()? })
+        Self::with_config(&RendererConfig::default())
+    }
+
+    pub fn with_config(cfg: &RendererConfig) -> Result<Self> {
+        Ok(Self { ctx: context::Context::new(cfg)? })
     }
 
     /// "name (backend)" of the adapter in use.
@@ -27,6 +31,11 @@ impl Renderer {
     /// Whether the backward pass uses native float atomics (else a compare-and-swap loop).
     pub fn native_float_atomics(&self) -> bool {
         self.ctx.native_float_atomics
+    }
+
+    /// (band passes, Gaussian upload chunks, tile intersections) of the latest render.
+    pub fn last_stats(&self) -> (u32, u32, u64) {
+        *self.ctx.last_stats.lock().unwrap()
     }
 
     pub fn render(&self, g: &Gaussians, cam: &Camera, opts: &RenderOptions) -> Result<RenderOutput> {

@@ -137,7 +137,10 @@ impl Context {
             bail!("{} Gaussians exceed this device's storage-buffer binding limit ({} bytes allow {})", n, max_b, max_b / (PROJ_STRIDE * 4));
         }
         let per_g = (PARAM_STRIDE.max(3 * k) * 4) as u64;
-        let chunk_len = (((max_b / per_g) as usize) / 256 * 256).max(256);
+        let chunk_len = ((max_b / per_g) as usize).max(1);
+        if npix as u64 * 16 > max_b {
+            bail!("a {w}x{h} image exceeds this device's storage-buffer binding limit ({max_b} bytes for 16 bytes per pixel)");
+        }
         let mut chunks = Vec::new();
         let mut start = 0;
         while start < n {
@@ -202,6 +205,7 @@ impl Context {
         let cap = (max_b / 4).min(o.max_intersections_per_pass.map(|c| c as u64).unwrap_or(u64::MAX)).min(u32::MAX as u64 / 2);
         let counts = self.storage("isect counts", (n as u64 + 1) * 4);
         let mut bands = vec![(0u32, tiles_y)];
+        let (mut passes, mut total_isect) = (0u32, 0u64);
         while let Some((ty0, ty1)) = bands.pop() {
             let mut f = base;
             f.band = [ty0, ty1, n as u32, 0];
@@ -222,6 +226,8 @@ impl Context {
                 bail!("one row of tiles has {m} Gaussian-tile intersections, over the per-pass cap {cap}");
             }
             let m = m as u32;
+            passes += 1;
+            total_isect += m as u64;
             f.band[3] = m;
             let u = self.uniform(&f);
             let band_tiles = (ty1 - ty0) * tiles_x;
@@ -247,6 +253,7 @@ impl Context {
             self.queue.submit([enc.finish()]);
         }
 
+        *self.last_stats.lock().unwrap() = (passes, chunks.len() as u32, total_isect);
         let rgba = to_f32s(&self.read(&out_rgba, 0, npix as u64 * 16)?);
         let depth = to_f32s(&self.read(&out_depth, 0, npix as u64 * 4)?);
         let out = RenderOutput {

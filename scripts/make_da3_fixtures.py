@@ -266,6 +266,7 @@ def save_model(wrapper: DepthAnything3, model_name: str, cfg: dict, out_dir: str
             for p in params:
                 p.data = p.data.half()
     wrapper.save_pretrained(out_dir)
+    canonicalize_safetensors(os.path.join(out_dir, "model.safetensors"))
     card = os.path.join(out_dir, "README.md")  # the mixin's generated model card: not part of the fixture
     if os.path.exists(card):
         os.remove(card)
@@ -277,6 +278,22 @@ def save_model(wrapper: DepthAnything3, model_name: str, cfg: dict, out_dir: str
         json.dump({"model_name": model_name, "config": cfg}, fh, indent=2)
         fh.write("\n")
     os.replace(os.path.join(out_dir, "config.json.tmp"), os.path.join(out_dir, "config.json"))
+
+
+def canonicalize_safetensors(path: str):
+    """Sort the header's `__metadata__` entries (safetensors writes them in hash-map order, which varies from
+    run to run) so the file is byte-identical between runs. Tensor entries and data are untouched."""
+    with open(path, "rb") as fh:
+        n = int.from_bytes(fh.read(8), "little")
+        header = json.loads(fh.read(n))
+        data = fh.read()
+    if "__metadata__" in header:
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    raw = json.dumps(header, separators=(",", ":")).encode()
+    raw += b" " * (-len(raw) % 8)  # the format pads the header with spaces to a multiple of 8
+    with open(path + ".tmp", "wb") as fh:
+        fh.write(len(raw).to_bytes(8, "little") + raw + data)
+    os.replace(path + ".tmp", path)
 
 
 def check_reload(model_name: str, out_dir: str, wrapper: DepthAnything3):
@@ -578,9 +595,6 @@ def write_real_presets(out_root):
 
 
 def main():
-    if os.environ.get("PYTHONHASHSEED") != "0":
-        # safetensors writes its alias metadata from a set: fix string hashing so the files are byte-identical.
-        os.execve(sys.executable, [sys.executable] + sys.argv, {**os.environ, "PYTHONHASHSEED": "0"})
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=os.path.join(REPO, "fixtures", "da3"))
     ap.add_argument("--seed", type=int, default=3)

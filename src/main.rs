@@ -1,1 +1,150 @@
-fn main() {}
+//! `nodrift3r`: the command-line front end.
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+
+use nodrift3r::export::{self, ExportFormat};
+use nodrift3r::pipeline::{ComputeDevice, Engine, ReconstructOptions};
+use nodrift3r::weights::DEFAULT_MODEL;
+
+#[derive(Parser)]
+#[command(name = "nodrift3r", version, about = "Pose-free feed-forward 3D reconstruction (Depth Anything 3 on candle)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Predict depth, cameras and points for a set of views.
+    Reconstruct(ReconstructArgs),
+    /// Time a real-sized network with random weights (per stage, with peak memory).
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Preset to build with random weights.
+    #[arg(long, default_value = "da3-large")]
+    preset: String,
+    /// Comma list of view counts.
+    #[arg(long, default_value = "6,12,24")]
+    views: String,
+    /// Square input side in pixels (rounded down to a multiple of 14).
+    #[arg(long, default_value_t = 224)]
+    res: usize,
+    /// Runs per configuration; the best is reported.
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    set_threads(args.threads)?;
+    let views = args
+        .views
+        .split(',')
+        .map(|v| v.trim().parse::<usize>().with_context(|| format!("--views: `{v}` is not a number")))
+        .collect::<Result<Vec<_>>>()?;
+    anyhow::ensure!(views.iter().all(|&v| v > 0), "--views must be positive");
+    for row in nodrift3r::bench::run(&args.preset, &views, args.res, args.repeats)? {
+        println!("{}", nodrift3r::bench::format_row(&args.preset, &row));
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+struct ReconstructArgs {
+    /// Image files and/or directories of images (a directory is read in file-name order).
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Model folder (config.json + model.safetensors) or an HF repo id.
+    #[arg(long, default_value = DEFAULT_MODEL)]
+    model: String,
+    /// Output directory.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Size bound of the processed images in pixels.
+    #[arg(long, default_value_t = 504)]
+    process_res: usize,
+    /// upper_bound_resize | upper_bound_crop | lower_bound_resize | lower_bound_crop
+    #[arg(long, default_value = "upper_bound_resize")]
+    process_res_method: String,
+    /// first | middle | saddle_balanced | saddle_sim_range
+    #[arg(long, default_value = "saddle_balanced")]
+    ref_view_strategy: String,
+    /// Solve the cameras from the predicted ray maps instead of the camera decoder.
+    #[arg(long)]
+    use_ray_pose: bool,
+    /// Comma list of npz, cameras, points, gs_ply.
+    #[arg(long, default_value = "npz,cameras,points")]
+    export: String,
+    /// Known cameras (a cameras.json for the input images) that condition the model.
+    #[arg(long)]
+    cameras: Option<PathBuf>,
+    /// CPU threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// cpu, or cuda[:N] when built with the `cuda` feature.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Seed of the RANSAC ray-pose solver and point subsampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn set_threads(threads: Option<usize>) -> Result<()> {
+    if let Some(n) = threads {
+        anyhow::ensure!(n > 0, "--threads must be at least 1");
+        // candle's CPU kernels and gemm size their pools from RAYON_NUM_THREADS.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("cannot size the thread pool")?;
+    }
+    Ok(())
+}
+
+fn reconstruct(args: ReconstructArgs) -> Result<()> {
+    set_threads(args.threads)?;
+    let formats = export::parse_formats(&args.export)?;
+    let options = ReconstructOptions {
+        process_res: args.process_res,
+        method: args.process_res_method.parse()?,
+        strategy: args.ref_view_strategy.parse()?,
+        use_ray_pose: args.use_ray_pose,
+        infer_gs: formats.contains(&ExportFormat::Gaussians),
+        seed: args.seed,
+    };
+    anyhow::ensure!(args.process_res >= 14, "--process-res must be at least 14");
+    let device: ComputeDevice = args.device.parse()?;
+    if args.output.exists() && !args.output.is_dir() {
+        anyhow::bail!("output {} exists and is not a directory", args.output.display());
+    }
+    let paths = nodrift3r::inputs::collect_images(&args.inputs)?;
+    let engine = Engine::load(&args.model, device)?;
+    let conditioning = match &args.cameras {
+        Some(p) => Some(export::cameras::read_cameras(p)?),
+        None => None,
+    };
+    let run = engine.reconstruct_files(&paths, conditioning.as_ref(), &options)?;
+    std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;
+    let written = run.export(&args.output, &formats, args.seed)?;
+    eprintln!("{}", run.summary());
+    for w in written {
+        println!("{}", w.display());
+    }
+    Ok(())
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Reconstruct(a) => reconstruct(a),
+        Command::Bench(a) => bench(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,239 @@
+//! The `nodrift3r reconstruct` command on good and bad input: outputs readable by their formats' rules,
+//! and for every bad input one clear message naming the file, a non-zero exit, no panic and no output.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_nodrift3r"))
+}
+
+fn repo(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
+}
+
+fn tiny_model() -> PathBuf {
+    repo("fixtures/da3/anyview")
+}
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("nodrift3r-cli-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn reconstruct(inputs: &[&Path], model: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut c = bin();
+    c.arg("reconstruct");
+    for i in inputs {
+        c.arg(i);
+    }
+    c.arg("--model").arg(model).arg("-o").arg(out).args(["--process-res", "98", "--threads", "2"]).args(extra);
+    c.output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A failed run: non-zero exit, no panic, one message that contains every `needle`, nothing written.
+fn assert_clean_failure(o: &Output, out: &Path, needles: &[&str]) {
+    let err = stderr(o);
+    assert!(!o.status.success(), "expected failure, got success; stderr: {err}");
+    assert_eq!(o.status.code(), Some(1), "exit code; stderr: {err}");
+    assert!(!err.contains("panicked"), "panic: {err}");
+    for n in needles {
+        assert!(err.contains(n), "message lacks `{n}`: {err}");
+    }
+    if out.exists() {
+        let left: Vec<_> = std::fs::read_dir(out).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert!(left.is_empty(), "a failed run left files: {left:?}");
+    }
+}
+
+fn example(i: usize) -> PathBuf {
+    repo(&format!("fixtures/examples/view_{i}.jpg"))
+}
+
+#[test]
+fn directory_of_views_gives_all_outputs() {
+    let out = temp_dir("ok").join("out");
+    let o = reconstruct(&[&repo("fixtures/examples")], &tiny_model(), &out, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("reconstructed 3 view(s) at 98x70"), "summary line: {err}");
+    let npz = std::fs::read(out.join("results.npz")).unwrap();
+    assert_eq!(&npz[..2], b"PK", "npz is a zip archive");
+    for name in ["depth.npy", "conf.npy", "extrinsics.npy", "intrinsics.npy", "image.npy", "ray.npy", "ray_conf.npy"] {
+        assert!(npz.windows(name.len()).any(|w| w == name.as_bytes()), "results.npz lacks {name}");
+    }
+    let cams: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cameras.json")).unwrap()).unwrap();
+    let list = cams["cameras"].as_array().unwrap();
+    assert_eq!(list.len(), 3);
+    assert_eq!(list[0]["name"], "view_0");
+    assert_eq!(list[0]["w2c"][3], serde_json::json!([0.0, 0.0, 0.0, 1.0]));
+    let ply = std::fs::read(out.join("points.ply")).unwrap();
+    let header_end = ply.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+    let header = String::from_utf8_lossy(&ply[..header_end]);
+    let count: usize = header.lines().find(|l| l.starts_with("element vertex")).unwrap()[15..].trim().parse().unwrap();
+    assert!(count > 0 && count <= 3 * 98 * 70, "point count {count}");
+    assert_eq!(ply.len() - header_end, count * 15, "binary body of x,y,z float + r,g,b uchar");
+    let leftovers: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}
+
+#[test]
+fn one_view_works() {
+    let out = temp_dir("one").join("out");
+    let o = reconstruct(&[&example(0)], &tiny_model(), &out, &["--export", "npz,cameras"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("results.npz").is_file() && out.join("cameras.json").is_file());
+}
+
+#[test]
+fn grayscale_rgba_16bit_and_mixed_sizes_are_converted() {
+    let dir = temp_dir("formats");
+    image::GrayImage::from_fn(120, 90, |x, y| image::Luma([((x * 2 + y) % 256) as u8])).save(dir.join("a_gray.png")).unwrap();
+    image::RgbaImage::from_fn(100, 80, |x, y| image::Rgba([x as u8, y as u8, 90, 128])).save(dir.join("b_rgba.png")).unwrap();
+    image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_fn(110, 70, |x, y| image::Rgb([(x * 500) as u16, (y * 900) as u16, 30000]))
+        .save(dir.join("c_16bit.png"))
+        .unwrap();
+    let out = dir.join("out");
+    let o = reconstruct(&[&dir], &tiny_model(), &out, &["--export", "cameras"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let cams: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cameras.json")).unwrap()).unwrap();
+    let list = cams["cameras"].as_array().unwrap();
+    assert_eq!(list.len(), 3);
+    // mixed sizes are centre-cropped to the smallest processed size
+    for c in list {
+        assert_eq!((c["width"].as_u64(), c["height"].as_u64()), (list[0]["width"].as_u64(), list[0]["height"].as_u64()));
+    }
+}
+
+#[test]
+fn empty_directory_is_a_clear_error() {
+    let dir = temp_dir("empty");
+    let input = dir.join("nothing_here");
+    std::fs::create_dir_all(&input).unwrap();
+    std::fs::write(input.join("notes.txt"), "not an image").unwrap();
+    let out = dir.join("out");
+    let o = reconstruct(&[&input], &tiny_model(), &out, &[]);
+    assert_clean_failure(&o, &out, &["nothing_here", "contains no images"]);
+}
+
+#[test]
+fn missing_input_is_a_clear_error() {
+    let dir = temp_dir("missing");
+    let out = dir.join("out");
+    let o = reconstruct(&[&dir.join("no_such.png")], &tiny_model(), &out, &[]);
+    assert_clean_failure(&o, &out, &["no_such.png"]);
+}
+
+#[test]
+fn non_image_and_truncated_image_are_clear_errors() {
+    let dir = temp_dir("bad-images");
+    let fake = dir.join("fake.png");
+    std::fs::write(&fake, b"this is text, not a PNG").unwrap();
+    let out = dir.join("out");
+    let o = reconstruct(&[&example(0), &fake], &tiny_model(), &out, &[]);
+    assert_clean_failure(&o, &out, &["fake.png"]);
+
+    let full = std::fs::read(example(1)).unwrap();
+    let cut = dir.join("cut.jpg");
+    std::fs::write(&cut, &full[..full.len() / 3]).unwrap();
+    let o = reconstruct(&[&example(0), &cut], &tiny_model(), &out, &[]);
+    assert_clean_failure(&o, &out, &["cut.jpg"]);
+}
+
+fn copy_model(tag: &str) -> PathBuf {
+    let d = temp_dir(tag).join("model");
+    std::fs::create_dir_all(&d).unwrap();
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(tiny_model().join(f), d.join(f)).unwrap();
+    }
+    d
+}
+
+#[test]
+fn missing_and_corrupt_models_are_clear_errors() {
+    let dir = temp_dir("models");
+    let out = dir.join("out");
+    let o = reconstruct(&[&example(0)], &dir.join("no_model_here"), &out, &[]);
+    assert_clean_failure(&o, &out, &["no_model_here"]);
+
+    let m = copy_model("no-weights");
+    std::fs::remove_file(m.join("model.safetensors")).unwrap();
+    let o = reconstruct(&[&example(0)], &m, &out, &[]);
+    assert_clean_failure(&o, &out, &["model.safetensors"]);
+
+    let m = copy_model("corrupt-weights");
+    std::fs::write(m.join("model.safetensors"), b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}").unwrap();
+    let o = reconstruct(&[&example(0)], &m, &out, &[]);
+    assert_clean_failure(&o, &out, &["model.safetensors"]);
+
+    let m = copy_model("corrupt-config");
+    std::fs::write(m.join("config.json"), b"{\"model_name\": ").unwrap();
+    let o = reconstruct(&[&example(0)], &m, &out, &[]);
+    assert_clean_failure(&o, &out, &["config.json"]);
+}
+
+fn edit_config(model: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let p = model.join("config.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+    edit(&mut v);
+    std::fs::write(&p, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn weights_that_do_not_fit_the_architecture_are_named() {
+    let out = temp_dir("shapes").join("out");
+    // the head's fusion width no longer matches the stored tensors
+    let m = copy_model("wrong-shape");
+    edit_config(&m, |v| v["config"]["head"]["features"] = serde_json::json!(16));
+    let o = reconstruct(&[&example(0)], &m, &out, &[]);
+    assert_clean_failure(&o, &out, &["model.safetensors", "has shape", "the model expects"]);
+
+    // without the Gaussian head in the config, its stored tensors are unexpected
+    let m = copy_model("unexpected");
+    edit_config(&m, |v| {
+        let c = v["config"].as_object_mut().unwrap();
+        c.remove("gs_head");
+        c.remove("gs_adapter");
+    });
+    let o = reconstruct(&[&example(0)], &m, &out, &[]);
+    assert_clean_failure(&o, &out, &["unexpected tensor", "gs_head"]);
+}
+
+#[test]
+fn offline_repo_id_fails_fast_with_a_hint() {
+    let dir = temp_dir("offline");
+    let out = dir.join("out");
+    let mut c = bin();
+    c.env("HF_HOME", dir.join("hf")).env("HF_HUB_OFFLINE", "1");
+    let o = c
+        .args(["reconstruct"])
+        .arg(example(0))
+        .args(["--model", "depth-anything/DA3-LARGE-1.1", "-o"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_clean_failure(&o, &out, &["depth-anything/DA3-LARGE-1.1", "--model /path/to/that/folder"]);
+}
+
+#[test]
+fn bad_options_are_rejected() {
+    let out = temp_dir("options").join("out");
+    for (flag, value, needle) in [
+        ("--process-res-method", "sideways", "sideways"),
+        ("--ref-view-strategy", "best", "best"),
+        ("--export", "obj", "obj"),
+    ] {
+        let o = reconstruct(&[&example(0)], &tiny_model(), &out, &[flag, value]);
+        assert_clean_failure(&o, &out, &[needle]);
+    }
+}

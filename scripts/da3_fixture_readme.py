@@ -58,7 +58,11 @@ opacities, the conditioning normalisation/alignment and the nested combination (
 Reference details worth knowing (checked here, not all in DA3_SPEC.md): `_normalize_extrinsics` divides by
 `torch.median` of the camera-centre distances, which for an even count is the **lower** middle value (not the
 mean of the two); the quantiles (sky fill 0.99, nested conf median 0.5) are `torch.quantile`, i.e. linear
-interpolation between order statistics; `CameraEnc` always has 16 heads, so its head_dim is D/16.
+interpolation between order statistics; `CameraEnc` always has 16 heads, so its head_dim is D/16;
+`saddle_sim_range` takes max - min over a row *including* the (made ~0) diagonal, so with positive similarities
+it is argmax of the row maximum - and the two views of the most similar pair always tie, the tie being broken
+by float noise of c.c - 1 on the diagonal (here views 1 and 2 tie at 0.9484; the reference says 1), so a port
+should accept either view of that pair for `refview.saddle_sim_range`.
 
 ## How the random weights were made
 Every parameter is re-drawn from a seeded generator: Linear/Conv weights N(0, 1/fan_in), biases N(0, 0.05^2),

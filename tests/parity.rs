@@ -2,9 +2,10 @@
 //! (fixtures/da3/*, made by scripts/make_da3_fixtures.py), loaded through the same strict loader users
 //! get, compared stage by stage.
 //!
-//! Tolerance: fp32 on both sides; errors are max |ours - ref| / max |ref| per tensor. Backbone tokens and
-//! head outputs agree to ~1e-6; we allow 1e-4 (the bound for features), and 2e-4 for exp-activated
-//! outputs and decoded cameras, which amplify the last-ulp differences of matmul accumulation order.
+//! Tolerance: fp32 on both sides; errors are max |ours - ref| / max |ref| per tensor. Measured: backbone
+//! stages <= 1e-6, final outputs and cameras <= 4.3e-6 (exp activations and pose decoding amplify the last-ulp
+//! differences of matmul accumulation order). The bounds below are 10x tighter than the 1e-4 for
+//! features and leave ~7x headroom over what we measure.
 
 mod common;
 
@@ -12,10 +13,15 @@ use candle_core::{Device, Tensor};
 use common::{assert_close, Trace};
 use nodrift3r::model::net::{Da3Model, NetOptions, NetOutput};
 use nodrift3r::model::ref_view::{select_from_rows, RefViewStrategy};
+use nodrift3r::geometry::extrinsics::normalize_extrinsics;
+use nodrift3r::geometry::ray_pose::{candidate_count, ray_pose_cameras};
+use nodrift3r::geometry::sampler::RecordedPermutations;
+use nodrift3r::geometry::umeyama::align_to_input_extrinsics;
 use nodrift3r::model::Trace as OurTrace;
+use nalgebra::{Matrix3, Matrix3x4, Matrix4};
 
-const FEATURE_TOL: f32 = 1e-4;
-const OUTPUT_TOL: f32 = 2e-4;
+const FEATURE_TOL: f32 = 1e-5;
+const OUTPUT_TOL: f32 = 3e-5;
 
 fn load(variant: &str) -> (Da3Model, Trace) {
     let dir = common::fixture_dir(&format!("da3/{variant}"));
@@ -134,4 +140,100 @@ fn nested_variant_matches_reference() {
     assert_close("depth", &out.depth, &reference.get("depth").unwrap(), OUTPUT_TOL);
     let (e, _) = cameras_tensors(&out);
     assert_close("extrinsics", &e, &reference.get("extrinsics").unwrap(), OUTPUT_TOL);
+}
+
+fn mats4(t: &Tensor) -> Vec<Matrix4<f64>> {
+    common::host(t).chunks(16).map(|c| Matrix4::from_fn(|r, k| c[r * 4 + k] as f64)).collect()
+}
+
+fn mats3(t: &Tensor) -> Vec<Matrix3<f64>> {
+    common::host(t).chunks(9).map(|c| Matrix3::from_fn(|r, k| c[r * 3 + k] as f64)).collect()
+}
+
+fn w2c_tensor(m: &[Matrix3x4<f64>]) -> Tensor {
+    let v: Vec<f32> = m.iter().flat_map(|e| (0..3).flat_map(move |r| (0..4).map(move |c| e[(r, c)] as f32))).collect();
+    Tensor::from_vec(v, (m.len(), 3, 4), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn camera_conditioning_and_alignment_match_reference() {
+    let (model, reference) = load("anyview");
+    let images = reference.get("input.images").unwrap().squeeze(0).unwrap();
+    let input_w2c = mats4(&reference.get("cond.extrinsics_in").unwrap());
+    let input_k = mats3(&reference.get("cond.intrinsics_in").unwrap());
+    let normed = normalize_extrinsics(&input_w2c).unwrap();
+    let normed_t: Vec<f32> = normed.iter().flat_map(|m| (0..4).flat_map(move |r| (0..4).map(move |c| m[(r, c)] as f32))).collect();
+    assert_close(
+        "normalised extrinsics",
+        &Tensor::from_vec(normed_t, (normed.len(), 4, 4), &Device::Cpu).unwrap(),
+        &reference.get("cond.extrinsics_norm").unwrap(),
+        FEATURE_TOL,
+    );
+    let condition: Vec<_> = normed.iter().zip(&input_k).map(|(e, k)| (e.fixed_view::<3, 4>(0, 0).into_owned(), *k)).collect();
+    let mut ours = OurTrace::new();
+    let out = model.forward(&images, Some(&condition), &NetOptions::default(), Some(&mut ours)).unwrap();
+    assert_eq!(out.reference_view, 0, "conditioning disables the reference-view reordering");
+    assert_close("cam_enc tokens", &ours["cond.cam_enc"], &reference.get("cond.cam_enc").unwrap(), FEATURE_TOL);
+    assert_close("depth", &out.depth, &reference.get("cond.depth").unwrap(), OUTPUT_TOL);
+    assert_close("depth_conf", &out.depth_conf, &reference.get("cond.depth_conf").unwrap(), OUTPUT_TOL);
+    assert_close("pose_enc", out.pose_enc.as_ref().unwrap(), &reference.get("cond.pose_enc").unwrap(), OUTPUT_TOL);
+    let (e, _) = cameras_tensors(&out);
+    assert_close("extrinsics", &e, &reference.get("cond.extrinsics").unwrap(), OUTPUT_TOL);
+
+    // API post-processing: Umeyama Sim(3) onto the predicted poses, user extrinsics kept, depth rescaled.
+    let predicted: Vec<Matrix3x4<f64>> = out.cameras.as_ref().unwrap().iter().map(|(e, _)| *e).collect();
+    let input: Vec<Matrix3x4<f64>> = input_w2c.iter().map(|m| m.fixed_view::<3, 4>(0, 0).into_owned()).collect();
+    let aligned = align_to_input_extrinsics(&predicted, &input, true).unwrap();
+    assert_close("aligned extrinsics", &w2c_tensor(&aligned.extrinsics), &reference.get("cond.aligned_extrinsics").unwrap(), OUTPUT_TOL);
+    let depth = (out.depth / aligned.depth_divisor).unwrap();
+    assert_close("aligned depth", &depth, &reference.get("cond.aligned_depth").unwrap(), OUTPUT_TOL);
+}
+
+#[test]
+fn ray_pose_from_our_rays_matches_reference() {
+    let (model, reference) = load("anyview");
+    let (out, _) = run(&model, &reference, &NetOptions::default());
+    let ray = out.ray.as_ref().unwrap();
+    let (s, h, w, _) = ray.dims4().unwrap();
+    let (_, _, ih, iw) = reference.get("input.images").unwrap().squeeze(0).unwrap().dims4().unwrap();
+    let table: Vec<Vec<usize>> = reference
+        .get("raypose.sample_idx")
+        .unwrap()
+        .to_vec2::<i64>()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.into_iter().map(|v| v as usize).collect())
+        .collect();
+    assert_eq!(reference.index("raypose.randperm_count").unwrap(), table.len(), "only the hypothesis table was drawn");
+    let mut sampler = RecordedPermutations::from_table_and_permutations(&table, candidate_count(h * w), vec![]).unwrap();
+    let cams = ray_pose_cameras(
+        &common::host(ray),
+        &common::host(out.ray_conf.as_ref().unwrap()),
+        s,
+        h,
+        w,
+        ih,
+        iw,
+        &mut sampler,
+    )
+    .unwrap();
+    let e: Vec<Matrix3x4<f64>> = cams.iter().map(|c| c.0).collect();
+    let k: Vec<f32> = cams.iter().flat_map(|c| c.1.transpose().as_slice().iter().map(|&v| v as f32).collect::<Vec<_>>()).collect();
+    assert_close("ray-pose extrinsics", &w2c_tensor(&e), &reference.get("raypose.extrinsics").unwrap(), 1e-4);
+    assert_close("ray-pose intrinsics", &Tensor::from_vec(k, (s, 3, 3), &Device::Cpu).unwrap(), &reference.get("raypose.intrinsics").unwrap(), 1e-4);
+}
+
+#[test]
+fn world_points_match_reference_exporter() {
+    let (model, reference) = load("anyview");
+    let (out, _) = run(&model, &reference, &NetOptions::default());
+    let (s, h, w) = out.depth.dims3().unwrap();
+    let depth = common::host(&out.depth);
+    let mut pts = Vec::new();
+    for (v, (e, k)) in out.cameras.as_ref().unwrap().iter().enumerate() {
+        let p = nodrift3r::geometry::extrinsics::depth_to_world_points(&depth[v * h * w..(v + 1) * h * w], e, k, h, w).unwrap();
+        pts.extend(p.into_iter().flatten());
+    }
+    let ours = Tensor::from_vec(pts, (s, h, w, 3), &Device::Cpu).unwrap();
+    assert_close("world points", &ours, &reference.get("world_points").unwrap(), OUTPUT_TOL);
 }

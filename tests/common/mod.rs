@@ -54,6 +54,7 @@ pub fn rel_err(ours: &Tensor, reference: &Tensor) -> f32 {
 
 pub fn assert_close(what: &str, ours: &Tensor, reference: &Tensor, tol: f32) -> f32 {
     let e = rel_err(ours, reference);
+    eprintln!("{what}: relative error {e:.2e}");
     assert!(e <= tol, "{what}: relative error {e:.3e} > {tol:.0e}");
     e
 }

@@ -237,3 +237,29 @@ fn bad_options_are_rejected() {
         assert_clean_failure(&o, &out, &[needle]);
     }
 }
+
+#[test]
+fn repo_id_resolves_from_the_hf_cache_offline() {
+    // hf-hub's cache layout: $HF_HOME/hub/models--<owner>--<name>/{refs/main, snapshots/<commit>/...}
+    let dir = temp_dir("hf-cache");
+    let repo = dir.join("hf/hub/models--test-org--da3-tiny");
+    let snapshot = repo.join("snapshots/0123456789abcdef");
+    std::fs::create_dir_all(&snapshot).unwrap();
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::write(repo.join("refs/main"), "0123456789abcdef").unwrap();
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(tiny_model().join(f), snapshot.join(f)).unwrap();
+    }
+    let out = dir.join("out");
+    let o = bin()
+        .env("HF_HOME", dir.join("hf"))
+        .env("HF_HUB_OFFLINE", "1")
+        .arg("reconstruct")
+        .arg(example(0))
+        .args(["--model", "test-org/da3-tiny", "--process-res", "98", "--export", "cameras", "-o"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("cameras.json").is_file());
+}

@@ -237,3 +237,27 @@ fn world_points_match_reference_exporter() {
     let ours = Tensor::from_vec(pts, (s, h, w, 3), &Device::Cpu).unwrap();
     assert_close("world points", &ours, &reference.get("world_points").unwrap(), OUTPUT_TOL);
 }
+
+#[test]
+fn bf16_checkpoints_load_into_f32_exactly() {
+    // The same weights stored as bf16 and as their exact f32 values give identical outputs.
+    let src = common::fixture_dir("da3/anyview");
+    let tensors = candle_core::safetensors::load(src.join("model.safetensors"), &Device::Cpu).unwrap();
+    let root = std::env::temp_dir().join(format!("nodrift3r-bf16-{}", std::process::id()));
+    let mut outputs = Vec::new();
+    for dtype in [candle_core::DType::BF16, candle_core::DType::F32] {
+        let dir = root.join(format!("{dtype:?}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::copy(src.join("config.json"), dir.join("config.json")).unwrap();
+        let converted: std::collections::HashMap<String, Tensor> = tensors
+            .iter()
+            .map(|(k, t)| (k.clone(), t.to_dtype(candle_core::DType::BF16).unwrap().to_dtype(dtype).unwrap()))
+            .collect();
+        candle_core::safetensors::save(&converted, dir.join("model.safetensors")).unwrap();
+        let model = Da3Model::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
+        let reference = Trace::load("da3/anyview/trace.safetensors").unwrap();
+        outputs.push(run(&model, &reference, &NetOptions::default()).0.depth);
+    }
+    let _ = std::fs::remove_dir_all(&root);
+    assert_eq!(common::host(&outputs[0]), common::host(&outputs[1]));
+}

@@ -25,14 +25,6 @@ impl Fixture {
         Fixture { path, bytes }
     }
 
-    fn has(&self, name: &str) -> bool {
-        SafeTensors::deserialize(&self.bytes).unwrap().names().contains(&name)
-    }
-
-    fn names(&self) -> Vec<String> {
-        SafeTensors::deserialize(&self.bytes).unwrap().names().into_iter().map(String::from).collect()
-    }
-
     /// (values as f64, shape)
     fn get(&self, name: &str) -> Result<(Vec<f64>, Vec<usize>)> {
         let st = SafeTensors::deserialize(&self.bytes).with_context(|| format!("{}", self.path.display()))?;
@@ -296,6 +288,18 @@ fn umeyama_alignment_matches_reference() {
             assert!((g - w).abs().max() < 1e-9, "{case}: mapped extrinsics");
         }
     }
+}
+
+#[test]
+fn gs_pose_scale_follows_the_reference_rules() {
+    let fx = Fixture::open("geometry/umeyama.safetensors");
+    let (pred, input) = (fx.mat34s("small.pred"), fx.mat34s("small.input"));
+    // ref = first argument, as batch_align_poses_umeyama(gt, predicted).
+    let s = fx.f64s("small.s")[0];
+    assert!((gs_pose_scale(&pred, &input).unwrap() - s).abs() < 1e-9);
+    assert_eq!(gs_pose_scale(&input, &input), None, "equal poses: no scaling");
+    let same_centre = vec![input[0]; input.len()];
+    assert_eq!(gs_pose_scale(&same_centre, &input), Some(1.0), "failed alignment falls back to 1");
 }
 
 #[test]
@@ -566,13 +570,16 @@ fn ray_pose_rejects_bad_input() {
 
 // ---------------------------------------------------------------- ray → pose vs the reference
 
+/// (w2c, K) per view, as the net stores them.
+type Cameras = Vec<(Matrix3x4<f64>, Matrix3<f64>)>;
+
 /// Replays a reference solve: hypothesis table `sample_idx` [100, 8] then the given
 /// subsample permutations; returns the solved poses and the (w2c, K) the net stores.
 fn replay_reference(
     fx: &Fixture,
     prefix: &str,
     later: Vec<Vec<usize>>,
-) -> (Vec<RayPose>, Vec<(Matrix3x4<f64>, Matrix3<f64>)>, usize) {
+) -> (Vec<RayPose>, Cameras, usize) {
     let shape = fx.shape(&format!("{prefix}ray"));
     let (views, h, w) = (shape[1], shape[2], shape[3]);
     let ray = fx.f32s(&format!("{prefix}ray"));
@@ -642,7 +649,7 @@ fn replay_recorded(
     conf_key: &str,
     perm_prefix: &str,
     image_hw: (usize, usize),
-) -> (Vec<RayPose>, Vec<(Matrix3x4<f64>, Matrix3<f64>)>) {
+) -> (Vec<RayPose>, Cameras) {
     let shape = fx.shape(ray_key);
     let (views, h, w) = (shape[1], shape[2], shape[3]);
     let (ray, conf) = (fx.f32s(ray_key), fx.f32s(conf_key));

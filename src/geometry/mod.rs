@@ -28,4 +28,4 @@ pub use ray_pose::{ray_pose_cameras, solve_ray_pose, solve_ray_poses, RayPose};
 pub use rotation::{affine_inverse, gs_world_quaternion, mat_to_quat, quat_to_mat};
 pub use sampler::{RansacSampler, RecordedPermutations, SeededSampler, DEFAULT_RANSAC_SEED};
 pub use sh_rotation::{rotate_sh9, sh_rotation_matrices};
-pub use umeyama::{align_poses_umeyama, align_to_input_extrinsics, InputAlignment, Sim3, SimRansac};
+pub use umeyama::{align_poses_umeyama, align_to_input_extrinsics, gs_pose_scale, InputAlignment, Sim3, SimRansac};

@@ -49,9 +49,9 @@ fn seed_sequence_u64(seed: u64, n_words: usize) -> Vec<u64> {
         }
     }
     for &e in entropy.iter().skip(POOL_SIZE) {
-        for dst in 0..POOL_SIZE {
+        for slot in pool.iter_mut() {
             let h = hashmix(e, &mut hash_const);
-            pool[dst] = mix(pool[dst], h);
+            *slot = mix(*slot, h);
         }
     }
     let mut hash_const = INIT_B;

@@ -329,8 +329,8 @@ pub fn ql_decomposition(a: &Matrix3<f64>) -> (Matrix3<f64>, Matrix3<f64>) {
     let mut q = qr.q() * p;
     let mut l = p * qr.r() * p;
     let d = [l[(0, 0)], l[(1, 1)], l[(2, 2)]];
-    for c in 0..3 {
-        let s = sign(d[c]);
+    for (c, &dc) in d.iter().enumerate() {
+        let s = sign(dc);
         q.column_mut(c).scale_mut(s);
         l.row_mut(c).scale_mut(s);
     }

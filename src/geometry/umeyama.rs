@@ -178,6 +178,18 @@ pub fn align_poses_umeyama(
     Ok((sim, aligned))
 }
 
+/// The Gaussian adapter's pose scale when ground-truth poses were given (spec d.3, last note):
+/// `batch_align_poses_umeyama(ref = gt, est = predicted)` without RANSAC, 1.0 when the
+/// alignment fails (the reference catches the error), `None` when the two sets are equal
+/// (the reference then skips the scaling). The caller clamps it to [1/3, 3] and multiplies the
+/// c2w translations and the Gaussian depths by it.
+pub fn gs_pose_scale(gt_w2c: &[Matrix3x4<f64>], predicted_w2c: &[Matrix3x4<f64>]) -> Option<f64> {
+    if gt_w2c == predicted_w2c {
+        return None;
+    }
+    Some(align_poses_umeyama(gt_w2c, predicted_w2c, None).map_or(1.0, |(sim, _)| sim.scale))
+}
+
 /// Result of [`align_to_input_extrinsics`].
 #[derive(Clone, Debug)]
 pub struct InputAlignment {

@@ -52,6 +52,15 @@ fn to_f32s(b: &[u8]) -> Vec<f32> {
 }
 
 impl Context {
+    /// With SPLAT_WGPU_PROFILE=1, waits for the GPU and prints the time since `t` for a stage.
+    fn stage(&self, t: &mut std::time::Instant, name: &str) {
+        if std::env::var("SPLAT_WGPU_PROFILE").map(|v| v == "1").unwrap_or(false) {
+            let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+            eprintln!("  [splat-wgpu] {name}: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+            *t = std::time::Instant::now();
+        }
+    }
+
     fn frame(&self, cam: &Camera, o: &RenderOptions, k: usize, degree: u32) -> FrameU {
         let c = CamConsts::<f32>::new(cam, o);
         let w = &cam.w2c;
@@ -164,6 +173,7 @@ impl Context {
             start += len;
         }
 
+        let mut tp = std::time::Instant::now();
         let proj = self.storage("proj", n as u64 * PROJ_STRIDE * 4);
         let keys = self.storage("depth keys", n as u64 * 4);
         let vals = self.storage("depth ids", n as u64 * 4);
@@ -178,8 +188,12 @@ impl Context {
             let bg = self.bind(&self.pipes.project_fwd, &[(0, &u), (1, &c.params), (2, &c.sh), (3, &proj), (4, &keys), (5, &vals)]);
             self.dispatch(&mut enc, &self.pipes.project_fwd, &bg, (c.len as u32).div_ceil(256));
         }
+        self.queue.submit([enc.finish()]);
+        self.stage(&mut tp, "upload+project");
+        let mut enc = self.encoder();
         self.radix_sort(&mut enc, &keys, &vals, &tk, &tv, n as u32, 32);
         self.queue.submit([enc.finish()]);
+        self.stage(&mut tp, "depth sort");
 
         let out_rgba = self.storage("out rgba", npix as u64 * 16);
         let out_depth = self.storage("out depth", npix as u64 * 4);
@@ -216,6 +230,7 @@ impl Context {
             self.scan(&mut enc, &counts, n as u32 + 1);
             self.queue.submit([enc.finish()]);
             let m = to_u32s(&self.read(&counts, n as u64 * 4, 4)?)[0] as u64;
+            self.stage(&mut tp, "band count+scan+readback");
             if m > cap {
                 if ty1 - ty0 > 1 {
                     let mid = (ty0 + ty1) / 2;
@@ -241,16 +256,23 @@ impl Context {
             self.dispatch(&mut enc, &self.pipes.map_isect, &bg, (n as u32).div_ceil(256));
             let bits = 32 - band_tiles.leading_zeros();
             self.radix_sort(&mut enc, &it, &ig, &itk, &itv, m, bits);
+            self.queue.submit([enc.finish()]);
+            self.stage(&mut tp, "map+tile sort");
+            let mut enc = self.encoder();
             enc.clear_buffer(&ranges, 0, None);
             let bg = self.bind(&self.pipes.tile_ranges, &[(0, &u), (3, &ranges), (4, &it)]);
             self.dispatch(&mut enc, &self.pipes.tile_ranges, &bg, m.div_ceil(256));
             let bg = self.bind(&self.pipes.raster, &[(0, &u), (1, &proj), (2, &ig), (3, &ranges), (4, &out_rgba), (5, &out_depth), (6, &state)]);
             self.dispatch_xy(&mut enc, &self.pipes.raster, &bg, tiles_x, ty1 - ty0);
+            self.queue.submit([enc.finish()]);
+            self.stage(&mut tp, "ranges+raster");
+            let mut enc = self.encoder();
             if let Some((gout, g2d)) = &backward {
                 let bg = self.bind(&self.pipes.raster_bwd, &[(0, &u), (1, &proj), (2, &ig), (3, &ranges), (4, &state), (5, gout), (6, g2d)]);
                 self.dispatch_xy(&mut enc, &self.pipes.raster_bwd, &bg, tiles_x, ty1 - ty0);
             }
             self.queue.submit([enc.finish()]);
+            self.stage(&mut tp, "raster backward");
         }
 
         *self.last_stats.lock().unwrap() = (passes, chunks.len() as u32, total_isect);

@@ -1,0 +1,75 @@
+//! The projection against gsplat 1.5.3's pure-PyTorch reference (fixtures/gsplat/projection.json, float64;
+//! made by scripts/make_gsplat_fixtures.py). The torch reference has a fixed 3.33-sigma extent, so the
+//! comparison runs with `opacity_aware_extent: false`.
+use serde_json::Value;
+use splat_wgpu::{cpu, CameraOf, GaussiansOf, RenderOptions};
+
+fn arr(v: &Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().flat_map(|x| if x.is_array() { arr(x) } else { vec![x.as_f64().unwrap()] }).collect()
+}
+fn chunks<const K: usize>(v: &Value) -> Vec<[f64; K]> {
+    arr(v).chunks(K).map(|c| c.try_into().unwrap()).collect()
+}
+
+#[test]
+fn projection_matches_gsplat_torch_reference() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../fixtures/gsplat/projection.json");
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(path).expect("fixtures/gsplat/projection.json")).unwrap();
+    let o = RenderOptions { opacity_aware_extent: false, ..Default::default() };
+    let mut checked = 0;
+    for (si, s) in doc["scenes"].as_array().unwrap().iter().enumerate() {
+        let c = &s["camera"];
+        let w2c = chunks::<4>(&c["w2c"]);
+        let cam = CameraOf::<f64> {
+            w2c: [w2c[0], w2c[1], w2c[2], w2c[3]],
+            fx: c["fx"].as_f64().unwrap(),
+            fy: c["fy"].as_f64().unwrap(),
+            cx: c["cx"].as_f64().unwrap(),
+            cy: c["cy"].as_f64().unwrap(),
+            width: c["width"].as_u64().unwrap() as u32,
+            height: c["height"].as_u64().unwrap() as u32,
+        };
+        let g = GaussiansOf::<f64> {
+            means: chunks(&s["means"]),
+            quats_wxyz: chunks(&s["quats_wxyz"]),
+            scales: chunks(&s["scales"]),
+            opacities: arr(&s["opacities"]),
+            sh: chunks(&s["sh"]),
+            sh_degree: s["sh_degree"].as_u64().unwrap() as u32,
+        };
+        let gs = &s["gsplat"];
+        let radii = chunks::<2>(&gs["radii"]);
+        let means2d = chunks::<2>(&gs["means2d"]);
+        let conics = chunks::<3>(&gs["conics"]);
+        let depths = arr(&gs["depths"]);
+        let colors = chunks::<3>(&gs["colors"]);
+        let comps = arr(&gs["compensations"]);
+        let proj = cpu::project_all(&g, &cam, &o).unwrap();
+        let oa = RenderOptions { antialiased: true, ..o };
+        let proj_aa = cpu::project_all(&g, &cam, &oa).unwrap();
+        let (mut e_xy, mut e_con, mut e_col, mut e_comp) = (0f64, 0f64, 0f64, 0f64);
+        for i in 0..g.len() {
+            let visible = radii[i][0] > 0.0 && radii[i][1] > 0.0;
+            assert_eq!(proj[i].valid, visible, "scene {si} Gaussian {i}: visibility differs (gsplat radii {:?})", radii[i]);
+            if !visible {
+                continue;
+            }
+            let p = &proj[i];
+            assert_eq!(p.radius, radii[i], "scene {si} Gaussian {i}: radii");
+            let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1.0);
+            e_xy = e_xy.max(rel(p.xy[0], means2d[i][0])).max(rel(p.xy[1], means2d[i][1]));
+            assert!((p.depth - depths[i]).abs() < 1e-12);
+            let cs = conics[i].iter().fold(0f64, |m, v| m.max(v.abs()));
+            for k in 0..3 {
+                e_con = e_con.max((p.conic[k] - conics[i][k]).abs() / cs);
+                e_col = e_col.max((p.color[k] - colors[i][k]).abs());
+            }
+            if proj_aa[i].valid { e_comp = e_comp.max((proj_aa[i].opacity / g.opacities[i] - comps[i]).abs()); }
+            checked += 1;
+        }
+        eprintln!("scene {si} (SH degree {}): means2d rel {e_xy:.1e}, conics rel {e_con:.1e}, colours abs {e_col:.1e}, compensation abs {e_comp:.1e}", g.sh_degree);
+        // Conics and compensations see eps2d = 0.3 rounded to f32 (RenderOptions are f32): ~4e-8 relative.
+        assert!(e_xy < 1e-10 && e_col < 1e-10 && e_con < 2e-7 && e_comp < 2e-7);
+    }
+    assert!(checked > 100, "only {checked} visible Gaussians in the fixture");
+}

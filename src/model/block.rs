@@ -4,7 +4,7 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
-use super::ops::{linear, softmax_last, LayerNorm};
+use super::ops::{gelu_erf, linear, softmax_last, LayerNorm};
 use super::rope::RopeTables;
 use crate::config::FfnKind;
 
@@ -45,7 +45,7 @@ impl Ffn {
 impl Module for Ffn {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
-            Ffn::Mlp { fc1, fc2 } => fc2.forward(&fc1.forward(x)?.gelu_erf()?),
+            Ffn::Mlp { fc1, fc2 } => fc2.forward(&gelu_erf(&fc1.forward(x)?)?),
             Ffn::SwiGlu { w12, w3, hidden } => {
                 let x12 = w12.forward(x)?;
                 // first half of the rows is the SiLU-gated branch

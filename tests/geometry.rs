@@ -345,6 +345,9 @@ fn sh_rotation_matches_e3nn() {
     let d = sh_rotation_matrices(&Matrix3::identity());
     assert!((d[0][(0, 0)] - 1.0).abs() < 1e-12);
     assert!((&d[2] - DMatrix::<f64>::identity(5, 5)).abs().max() < 1e-12);
+    // Non-finite input does not panic.
+    let d = sh_rotation_matrices(&Matrix3::from_element(f64::NAN));
+    assert!(d[1].iter().all(|v| v.is_nan()));
 }
 
 #[test]

@@ -113,7 +113,11 @@ pub fn compose(r: &Matrix3<f64>, t: &Vector3<f64>) -> Matrix3x4<f64> {
 
 /// Nearest rotation (det +1) to `m`, as `sh_helpers.project_to_so3_strict` computes it:
 /// U·diag(1, 1, ±1)·Vᵀ from an SVD, then scaled by det^(−1/3).
+/// A non-finite input gives a NaN matrix (nalgebra's SVD would panic on it).
 pub fn project_to_so3(m: &Matrix3<f64>) -> Matrix3<f64> {
+    if !m.iter().all(|v| v.is_finite()) {
+        return Matrix3::from_element(f64::NAN);
+    }
     let svd = m.svd(true, true);
     let (u, v_t) = (svd.u.expect("requested U"), svd.v_t.expect("requested Vt"));
     let mut u_fixed = u;

@@ -96,8 +96,11 @@ pub fn wigner_d(l: usize, alpha: f64, beta: f64, gamma: f64) -> DMatrix<f64> {
 }
 
 /// The per-degree SH rotation matrices D⁰ (1x1), D¹ (3x3), D² (5x5) that `rotate_sh` applies
-/// for the camera-to-world rotation `c2w_rotation`.
+/// for the camera-to-world rotation `c2w_rotation`. A non-finite rotation gives NaN matrices.
 pub fn sh_rotation_matrices(c2w_rotation: &Matrix3<f64>) -> [DMatrix<f64>; 3] {
+    if !c2w_rotation.iter().all(|v| v.is_finite()) {
+        return [0, 1, 2].map(|l| DMatrix::from_element(2 * l + 1, 2 * l + 1, f64::NAN));
+    }
     let p = Matrix3::new(0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
     // P is a permutation: P⁻¹ = Pᵀ.
     let permuted = project_to_so3(&(p.transpose() * c2w_rotation * p));

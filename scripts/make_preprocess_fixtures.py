@@ -97,6 +97,31 @@ def make_inputs() -> dict:
     Image.open(d / "coffee.png").save(tmp, quality=90)
     os.replace(tmp, d / "photo.jpg")
     out["photo_jpeg"] = "inputs/photo.jpg"
+    # More JPEG flavours: 4:4:4, 4:2:2 at odd sizes, progressive, grayscale, and an EXIF orientation tag
+    # (which the reference ignores: no exif_transpose).
+    moto_full = Image.open(d / "moto.png")
+
+    class _Crop:  # crop by (x0, y0, w, h)
+        @staticmethod
+        def crop(box):
+            x0, y0, w, h = box
+            return moto_full.crop((x0, y0, x0 + w, y0 + h))
+
+    moto = _Crop()
+    variants = {
+        "jpeg_444": (moto.crop((0, 0, 121, 91)), dict(quality=85, subsampling=0)),
+        "jpeg_422": (moto.crop((100, 50, 117, 83)), dict(quality=75, subsampling=1)),
+        "jpeg_progressive": (moto.crop((200, 100, 131, 97)), dict(quality=80, progressive=True)),
+        "jpeg_gray": (moto.crop((50, 150, 99, 71)).convert("L"), dict(quality=90)),
+    }
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 CW to display"
+    variants["jpeg_exif_rotated"] = (moto.crop((10, 10, 90, 60)), dict(quality=90, exif=exif))
+    for name, (im, kw) in variants.items():
+        tmp = d / f"{name}.tmp.jpg"
+        im.save(tmp, **kw)
+        os.replace(tmp, d / f"{name}.jpg")
+        out[name] = f"inputs/{name}.jpg"
     return out
 
 
@@ -198,6 +223,7 @@ def make_pipeline_refs(inputs: dict) -> list:
         (["moto", "astronaut", "chelsea"], 140, "upper_bound_resize", True, False),  # mixed sizes
         (["moto", "coffee"], 98, "lower_bound_crop", False, False),                 # mixed, no K
         (["gray", "rgba", "rgb16"], 98, "upper_bound_resize", True, False),          # odd formats
+        (["photo_jpeg"], 140, "lower_bound_resize", True, False),                    # JPEG input
     ]
     cases = []
     for ci, (names, res, method, with_k, store_tensor) in enumerate(specs):

@@ -147,17 +147,12 @@ fn loading_matches_pil_convert_rgb() {
         let ours = fixture_image(input);
         let pil = fixture_image(case["rgb"].as_str().unwrap());
         let (n, max) = diff(&ours, &pil);
-        if input.ends_with(".jpg") {
-            // Different JPEG decoders (zune-jpeg here, libjpeg-turbo in PIL) differ by rounding in IDCT and
-            // chroma upsampling; the bound below is what we measured, see fixtures/preprocess/README.md.
-            println!("jpeg: {n} of {} values differ, max {max}", pil.as_raw().len());
-            assert!(max <= 8, "jpeg decode too far from libjpeg-turbo: max diff {max}");
-        } else {
-            assert_eq!(n, 0, "{input} (PIL mode {}): {n} values differ from PIL, max {max}", case["pil_mode"]);
-            exact += 1;
-        }
+        assert_eq!(n, 0, "{input} (PIL mode {}): {n} values differ from PIL, max {max}", case["pil_mode"]);
+        exact += 1;
     }
-    assert!(exact >= 5, "gray16, gray, rgba, gray+alpha and palette were compared");
+    assert!(exact >= 11, "16-bit, gray, alpha, palette PNGs and six JPEG flavours were compared");
+    // EXIF orientation 6 is ignored, as in the reference (no exif_transpose): stored size 90x60 stays.
+    assert_eq!(fixture_image("inputs/jpeg_exif_rotated.jpg").dimensions(), (90, 60));
     // The 16-bit files: gray clips (PIL "I;16"), RGB keeps the high byte.
     let g16 = fixture_image("inputs/gray16.png");
     assert!(g16.pixels().any(|p| p.0[0] == 255) && g16.pixels().any(|p| p.0[0] < 255));

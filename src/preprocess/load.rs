@@ -5,7 +5,9 @@
 //! - RGBA: alpha is dropped;
 //! - 16-bit grayscale (PIL mode "I;16"): values are clipped to 255, not scaled (`min(v, 255)`);
 //! - 16-bit RGB, RGBA and gray+alpha: PIL decodes these to 8 bits by keeping the high byte (`v >> 8`);
-//! - EXIF orientation is ignored: the reference never calls `ImageOps.exif_transpose`.
+//! - EXIF orientation is ignored: the reference never calls `ImageOps.exif_transpose`;
+//! - JPEG (gray or YCbCr) is decoded by libjpeg-turbo's code (mozjpeg, default islow IDCT and fancy upsampling),
+//!   giving the same pixels as PIL's libjpeg-turbo; CMYK JPEGs go through the `image` crate (not PIL-exact).
 //! The file format is sniffed from the content, as PIL does, not from the extension.
 
 use anyhow::{bail, Context, Result};
@@ -25,6 +27,13 @@ pub fn load_rgb8(path: &Path) -> Result<RgbImage> {
     if format == ImageFormat::Jpeg && !jpeg_has_end_after_scan(&bytes) {
         // The Rust decoder fills a cut-off scan silently; PIL (libjpeg) refuses it ("image file is truncated").
         bail!("cannot decode image {shown}: JPEG data is truncated (no end-of-image marker after the scan)");
+    }
+    if format == ImageFormat::Jpeg {
+        match decode_jpeg_libjpeg(&bytes) {
+            Ok(Some(img)) => return Ok(img),
+            Ok(None) => {} // CMYK / YCCK: not convertible by libjpeg; the image crate decodes those (not PIL-exact)
+            Err(msg) => bail!("cannot decode image {shown} as JPEG: {msg}"),
+        }
     }
     let img = ImageReader::with_format(Cursor::new(&bytes), format)
         .decode()
@@ -64,4 +73,31 @@ fn jpeg_has_end_after_scan(bytes: &[u8]) -> bool {
     let last_sos = bytes.windows(2).rposition(|w| w == [0xFF, 0xDA]);
     let last_eoi = bytes.windows(2).rposition(|w| w == [0xFF, 0xD9]);
     matches!((last_sos, last_eoi), (Some(s), Some(e)) if e > s)
+}
+
+/// Decodes a gray or YCbCr JPEG to RGB8 with libjpeg (mozjpeg). `Ok(None)` for colour spaces libjpeg cannot
+/// turn into RGB. libjpeg errors unwind out of the C code (without the panic hook) and become `Err`.
+fn decode_jpeg_libjpeg(bytes: &[u8]) -> std::result::Result<Option<RgbImage>, String> {
+    use mozjpeg::{ColorSpace, Decompress};
+    let run = || -> std::io::Result<Option<RgbImage>> {
+        let d = Decompress::new_mem(bytes)?;
+        if !matches!(d.color_space(), ColorSpace::JCS_GRAYSCALE | ColorSpace::JCS_YCbCr | ColorSpace::JCS_RGB) {
+            return Ok(None);
+        }
+        let mut started = d.rgb()?;
+        let (w, h) = (started.width() as u32, started.height() as u32);
+        let flat = started.read_scanlines_flat()?;
+        started.finish()?;
+        Ok(RgbImage::from_raw(w, h, flat))
+    };
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
+        Ok(Ok(Some(img))) => Ok(Some(img)),
+        Ok(Ok(None)) => Ok(None),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(payload) => Err(payload
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "libjpeg error".into())),
+    }
 }

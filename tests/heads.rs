@@ -6,20 +6,6 @@
 //! heads are tested in isolation. Key names/shapes of the real presets: fixtures/da3_keys/ (the reference
 //! state-dict listings; their non-backbone part).
 
-// camera.rs and gs_adapter.rs need `crate::geometry`, which lib.rs does not register yet: compile them into this
-// test crate next to the geometry module until it does.
-#[path = "../src/geometry/mod.rs"]
-#[allow(dead_code, unused_imports)]
-mod geometry;
-#[allow(unused_imports)]
-use nodrift3r::{config, model::block, model::dpt};
-#[path = "../src/model/camera.rs"]
-#[allow(dead_code)]
-mod camera;
-#[path = "../src/model/gs_adapter.rs"]
-#[allow(dead_code)]
-mod gs_adapter;
-
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 
@@ -29,9 +15,9 @@ use candle_nn::VarBuilder;
 use nalgebra::{Matrix3, Matrix3x4};
 use nodrift3r::weights::{KeyRecorder, StrictSafetensors};
 
-use camera::{decode_pose_encoding, encode_cameras, CameraDec, CameraEnc};
-use dpt::{mono_sky_fill, nested_combine, DptConfig, DualDpt, Dpt, GsDpt};
-use gs_adapter::{GaussianAdapter, GaussianAdapterConfig};
+use nodrift3r::model::camera::{decode_pose_encoding, encode_cameras, CameraDec, CameraEnc};
+use nodrift3r::model::dpt::{self, mono_sky_fill, nested_combine, DptConfig, DualDpt, Dpt, GsDpt};
+use nodrift3r::model::gs_adapter::{GaussianAdapter, GaussianAdapterConfig};
 
 /// Elementwise tolerance |ours − ref| ≤ ATOL + RTOL·|ref| (fp32 on both sides).
 const ATOL: f32 = 1e-5;

@@ -109,6 +109,21 @@ fn linspace_f32(start: f64, end: f64, steps: usize) -> Vec<f32> {
 /// The UV positional embedding of spec c.1, already multiplied by 0.1: a [1, c, h, w] tensor for a map of c channels
 /// and h×w pixels inside an image of `img_h`×`img_w` pixels. Channel blocks: sin(uω), cos(uω), sin(vω), cos(vω).
 pub fn uv_pos_embed(channels: usize, h: usize, w: usize, img_h: usize, img_w: usize, device: &Device) -> anyhow::Result<Tensor> {
+    let (pe_u, pe_v) = uv_pos_embed_parts(channels, h, w, img_h, img_w, device)?;
+    let half = channels / 2;
+    Ok(Tensor::cat(&[pe_u.broadcast_as((1, half, h, w))?, pe_v.broadcast_as((1, half, h, w))?], 1)?)
+}
+
+/// The two halves of `uv_pos_embed` before broadcasting: the u part [1, c/2, 1, w] (channels 0..c/2, constant along
+/// rows) and the v part [1, c/2, h, 1] (channels c/2..c, constant along columns).
+fn uv_pos_embed_parts(
+    channels: usize,
+    h: usize,
+    w: usize,
+    img_h: usize,
+    img_w: usize,
+    device: &Device,
+) -> anyhow::Result<(Tensor, Tensor)> {
     ensure!(channels % 4 == 0 && channels > 0, "UV positional embedding needs a channel count divisible by 4, got {channels}");
     ensure!(h > 0 && w > 0 && img_h > 0 && img_w > 0, "UV positional embedding needs non-empty sizes");
     let aspect = img_w as f64 / img_h as f64;
@@ -130,16 +145,20 @@ pub fn uv_pos_embed(channels: usize, h: usize, w: usize, img_h: usize, img_w: us
         out
     };
     let half = channels / 2;
-    let pe_u = Tensor::from_vec(sincos(&u), (1, half, 1, w), device)?.broadcast_as((1, half, h, w))?;
-    let pe_v = Tensor::from_vec(sincos(&v), (1, half, h, 1), device)?.broadcast_as((1, half, h, w))?;
-    Ok(Tensor::cat(&[pe_u, pe_v], 1)?)
+    let pe_u = Tensor::from_vec(sincos(&u), (1, half, 1, w), device)?;
+    let pe_v = Tensor::from_vec(sincos(&v), (1, half, h, 1), device)?;
+    Ok((pe_u, pe_v))
 }
 
-/// `x + 0.1·pe` for an NCHW map (the reference's `_add_pos_embed`).
+/// `x + 0.1·pe` for an NCHW map (the reference's `_add_pos_embed`), adding each half of the embedding by
+/// broadcasting so that no full-size embedding tensor is built.
 fn add_pos_embed(x: &Tensor, img_h: usize, img_w: usize) -> anyhow::Result<Tensor> {
     let (_, c, h, w) = x.dims4()?;
-    let pe = uv_pos_embed(c, h, w, img_h, img_w, x.device())?.to_dtype(x.dtype())?;
-    Ok(x.broadcast_add(&pe)?)
+    let (pe_u, pe_v) = uv_pos_embed_parts(c, h, w, img_h, img_w, x.device())?;
+    let half = c / 2;
+    let first = x.narrow(1, 0, half)?.broadcast_add(&pe_u.to_dtype(x.dtype())?)?;
+    let second = x.narrow(1, half, half)?.broadcast_add(&pe_v.to_dtype(x.dtype())?)?;
+    Ok(Tensor::cat(&[first, second], 1)?)
 }
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, bias: bool, vb: VarBuilder) -> candle_core::Result<Conv2d> {

@@ -5,6 +5,7 @@ pub mod backbone;
 pub mod block;
 pub mod camera;
 pub mod dpt;
+pub mod gs_adapter;
 pub mod net;
 pub mod ops;
 pub mod ref_view;

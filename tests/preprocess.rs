@@ -265,7 +265,11 @@ impl Drop for TempDir {
 fn load_err(path: &Path) -> String {
     match load_rgb8(path) {
         Ok(img) => panic!("{} loaded as {:?}", path.display(), img.dimensions()),
-        Err(e) => format!("{e:#}"),
+        Err(e) => {
+            let msg = format!("{e:#}");
+            println!("{msg}");
+            msg
+        }
     }
 }
 
@@ -298,6 +302,16 @@ fn bad_image_files_give_errors_naming_the_file() {
     std::fs::write(&truncated_jpg, &jpeg[..jpeg.len() / 3]).unwrap();
     let e = load_err(&truncated_jpg);
     assert!(e.contains("truncated.jpg"), "{e}");
+
+    // A JPEG whose frame header says height 0: libjpeg's fatal error must come back as an error.
+    let mut zero_jpg = jpeg.clone();
+    let sof = zero_jpg.windows(2).position(|w| w == [0xFF, 0xC0]).expect("baseline SOF0 marker");
+    zero_jpg[sof + 5] = 0;
+    zero_jpg[sof + 6] = 0;
+    let zero_jpg_path = dir.0.join("zero_height.jpg");
+    std::fs::write(&zero_jpg_path, &zero_jpg).unwrap();
+    let e = load_err(&zero_jpg_path);
+    assert!(e.contains("zero_height.jpg") && e.contains("JPEG"), "{e}");
 
     // A PNG whose header says 0x0 (valid signature and chunk CRCs).
     let zero = dir.0.join("zero.png");

@@ -86,9 +86,11 @@ fn decode_jpeg_libjpeg(bytes: &[u8]) -> std::result::Result<Option<RgbImage>, St
         }
         let mut started = d.rgb()?;
         let (w, h) = (started.width() as u32, started.height() as u32);
-        let flat = started.read_scanlines_flat()?;
+        let flat: Vec<u8> = started.read_scanlines::<u8>()?;
         started.finish()?;
-        Ok(RgbImage::from_raw(w, h, flat))
+        let img = RgbImage::from_raw(w, h, flat)
+            .ok_or_else(|| std::io::Error::other(format!("libjpeg returned a short buffer for {w}x{h}")))?;
+        Ok(Some(img))
     };
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
         Ok(Ok(Some(img))) => Ok(Some(img)),

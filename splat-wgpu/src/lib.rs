@@ -6,6 +6,7 @@
 pub mod cpu;
 pub mod gpu;
 pub mod math;
+pub mod ply;
 pub mod real;
 pub mod sh;
 pub mod types;

@@ -117,6 +117,12 @@ def make_inputs() -> dict:
     exif = Image.Exif()
     exif[0x0112] = 6  # "rotate 90 CW to display"
     variants["jpeg_exif_rotated"] = (moto.crop((10, 10, 90, 60)), dict(quality=90, exif=exif))
+    # A 300x3 strip and a 28x28 square: at process_res 28 they become 28x1 and 28x28, so the batch crop
+    # offset (28-1)/2 = 13.5 rounds to 14 in torchvision but K shifts by 27//2 = 13.
+    save_png_rgb(d / "strip.png", np.ascontiguousarray(np.asarray(moto_full)[100:103, 50:350]))
+    out["strip"] = "inputs/strip.png"
+    save_png_rgb(d / "square.png", np.ascontiguousarray(np.asarray(moto_full)[150:178, 200:228]))
+    out["square"] = "inputs/square.png"
     for name, (im, kw) in variants.items():
         tmp = d / f"{name}.tmp.jpg"
         im.save(tmp, **kw)
@@ -190,6 +196,34 @@ def make_kernel_refs(inputs: dict) -> list:
     return cases
 
 
+def content_hash(arr: np.ndarray) -> str:
+    """sum_i (v_i + 1) * splitmix64(i) mod 2^64 over the row-major bytes (tests/preprocess.rs mirrors it)."""
+    v = arr.reshape(-1).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        z = (np.arange(v.size, dtype=np.uint64) + np.uint64(1)) * np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+        h = np.sum((v + np.uint64(1)) * z, dtype=np.uint64)
+    return f"{int(h):016x}"
+
+
+def make_kernel_sweep(inputs: dict) -> list:
+    """Many more size pairs on the whole photo crops, recorded as content hashes to keep the fixtures small."""
+    rng = np.random.default_rng(2024)
+    cases = []
+    for name in ("moto", "astronaut", "chelsea", "coffee"):
+        src = np.asarray(Image.open(ROOT / inputs[name]).convert("RGB"))
+        h, w = src.shape[:2]
+        for _ in range(40):
+            dw = int(rng.integers(1, 2 * w + 1))
+            dh = int(rng.integers(1, 2 * h + 1))
+            for interp, flag in (("cubic", cv2.INTER_CUBIC), ("area", cv2.INTER_AREA)):
+                ref = cv2.resize(src, (dw, dh), interpolation=flag)
+                cases.append({"input": inputs[name], "dst": [dw, dh], "interp": interp, "hash": content_hash(ref)})
+    return cases
+
+
 def synthetic_k(path: Path, i: int) -> np.ndarray:
     w, h = Image.open(path).size
     return np.array([[1.15 * w + i, 0.0, w / 2 + 3.3], [0.0, 1.05 * w - i, h / 2 - 2.7], [0.0, 0.0, 1.0]], np.float64)
@@ -224,6 +258,7 @@ def make_pipeline_refs(inputs: dict) -> list:
         (["moto", "coffee"], 98, "lower_bound_crop", False, False),                 # mixed, no K
         (["gray", "rgba", "rgb16"], 98, "upper_bound_resize", True, False),          # odd formats
         (["photo_jpeg"], 140, "lower_bound_resize", True, False),                    # JPEG input
+        (["strip", "square"], 28, "upper_bound_resize", True, True),                 # odd batch-crop offset
     ]
     cases = []
     for ci, (names, res, method, with_k, store_tensor) in enumerate(specs):
@@ -278,6 +313,7 @@ def main():
         },
         "load": make_load_refs(inputs),
         "kernels": make_kernel_refs(inputs),
+        "kernel_sweep": make_kernel_sweep(inputs),
         "pipeline": make_pipeline_refs(inputs),
     }
     write_atomic(ROOT / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())

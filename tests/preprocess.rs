@@ -70,6 +70,47 @@ fn resize_kernels_match_cv2_exactly() {
     println!("{} resize cases, {values} values, all identical to cv2", cases.len());
 }
 
+/// Mirror of `content_hash` in the fixture script: sum_i (v_i + 1) * splitmix64(i) mod 2^64.
+fn content_hash(bytes: &[u8]) -> String {
+    let mut h = 0u64;
+    for (i, &v) in bytes.iter().enumerate() {
+        let mut z = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        h = h.wrapping_add((v as u64 + 1).wrapping_mul(z));
+    }
+    format!("{h:016x}")
+}
+
+#[test]
+fn resize_sweep_matches_cv2_hashes() {
+    let m = manifest();
+    let cases = m["kernel_sweep"].as_array().unwrap();
+    assert!(cases.len() >= 300);
+    let mut failures = Vec::new();
+    let mut cache = std::collections::HashMap::new();
+    for case in cases {
+        let rel = case["input"].as_str().unwrap();
+        let src = cache.entry(rel.to_string()).or_insert_with(|| fixture_image(rel));
+        let d = usizes(&case["dst"]);
+        let interp = if case["interp"] == "cubic" { Interp::Cubic } else { Interp::Area };
+        let ours = cv_resize(src, d[0], d[1], interp);
+        if content_hash(ours.as_raw()) != case["hash"].as_str().unwrap() {
+            failures.push(format!("{rel} {}x{} -> {}x{} {interp:?}", src.width(), src.height(), d[0], d[1]));
+        }
+    }
+    assert!(failures.is_empty(), "{} of {} sweep cases differ from cv2:\n{}", failures.len(), cases.len(), failures.join("\n"));
+}
+
+#[test]
+fn content_hash_sees_a_one_level_change() {
+    let a = vec![7u8; 1000];
+    let mut b = a.clone();
+    b[517] = 8;
+    assert_ne!(content_hash(&a), content_hash(&b));
+}
+
 #[test]
 fn resize_to_same_size_is_a_copy() {
     let img = fixture_image("inputs/chelsea.png");

@@ -82,3 +82,72 @@ fn gradients_match_finite_differences_sh1_antialiased() {
 fn gradients_match_finite_differences_sh0_second_scene() {
     check(3, 0, RenderOptions::default());
 }
+
+/// The 6-dof pose gradient against finite differences of left-multiplied perturbations, and the expected-depth
+/// chain rule against finite differences of a loss on `depth / alpha`.
+#[test]
+fn pose_tangent_and_expected_depth_gradients() {
+    let mut rng = Rng::new(8);
+    let (w, h) = (32u32, 24u32);
+    let cam = camera(&mut rng, w, h).cast::<f64>();
+    let g = scene(&mut rng, 20, 2, 0.9, false).cast::<f64>();
+    let o = RenderOptions::default();
+    let npix = (w * h) as usize;
+    let go = out_grads::<f64>(&mut rng, npix);
+    let wd: Vec<f64> = (0..npix).map(|_| rng.uni(-1.0, 1.0) as f64).collect();
+    // Loss = sum(go * outputs) + sum(wd * expected depth).
+    let loss_ed = |g: &G, c: &C| {
+        let out = cpu::render(g, c, &o).unwrap();
+        let ed = out.expected_depth();
+        loss(g, c, &o, &go) + ed.iter().zip(&wd).map(|(a, b)| a * b).sum::<f64>()
+    };
+    let out = cpu::render(&g, &cam, &o).unwrap();
+    let mut go2 = go.clone();
+    go2.add_expected_depth_grad(&out, &wd);
+    let (_, gr) = cpu::render_backward(&g, &cam, &o, &go2).unwrap();
+    let tangent = gr.w2c_tangent(&cam);
+    let eps = 1e-6;
+    for k in 0..6 {
+        // Generator A_k: rho (k < 3) or omega (k >= 3), d w2c = A w2c.
+        let mut a = [[0.0f64; 4]; 4];
+        match k {
+            0..=2 => a[k][3] = 1.0,
+            3 => { a[1][2] = -1.0; a[2][1] = 1.0; }
+            4 => { a[0][2] = 1.0; a[2][0] = -1.0; }
+            _ => { a[0][1] = -1.0; a[1][0] = 1.0; }
+        }
+        let moved = |s: f64| {
+            let mut c = cam;
+            for i in 0..3 {
+                for j in 0..4 {
+                    let mut v = cam.w2c[i][j];
+                    for m in 0..4 {
+                        let row_m = if m == 3 { [0.0, 0.0, 0.0, 1.0] } else { cam.w2c[m] };
+                        v += s * a[i][m] * row_m[j];
+                    }
+                    c.w2c[i][j] = v;
+                }
+            }
+            c
+        };
+        let fd = (loss_ed(&g, &moved(eps)) - loss_ed(&g, &moved(-eps))) / (2.0 * eps);
+        let err = (tangent[k] - fd).abs() / (fd.abs() + 1e-3);
+        eprintln!("pose tangent {k}: analytic {:.6e} fd {:.6e} rel {err:.1e}", tangent[k], fd);
+        assert!(err < 1e-5, "tangent {k}: {} vs {fd}", tangent[k]);
+    }
+    // Expected depth through the means.
+    let mut worst = 0f64;
+    for i in 0..g.len() {
+        for a in 0..3 {
+            let mut gp = g.clone();
+            gp.means[i][a] += eps;
+            let mut gm = g.clone();
+            gm.means[i][a] -= eps;
+            let fd = (loss_ed(&gp, &cam) - loss_ed(&gm, &cam)) / (2.0 * eps);
+            let err = (gr.means[i][a] - fd).abs() / (fd.abs() + 1e-3);
+            worst = worst.max(err);
+            assert!(err < 1e-4, "mean {i}.{a}: {} vs {fd}", gr.means[i][a]);
+        }
+    }
+    eprintln!("expected-depth loss, means: max rel err {worst:.1e}");
+}

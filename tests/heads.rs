@@ -10,13 +10,13 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 
 use anyhow::{ensure, Context, Result};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 use nalgebra::{Matrix3, Matrix3x4};
 use nodrift3r::weights::{KeyRecorder, StrictSafetensors};
 
 use nodrift3r::model::camera::{decode_pose_encoding, encode_cameras, CameraDec, CameraEnc};
-use nodrift3r::model::dpt::{self, mono_sky_fill, nested_combine, DptConfig, DualDpt, Dpt, GsDpt};
+use nodrift3r::model::dpt::{self, mono_sky_fill, nested_combine, DptConfig, DualDpt, Dpt, GsDpt, UpsampleMode};
 use nodrift3r::model::gs_adapter::{GaussianAdapter, GaussianAdapterConfig};
 
 /// Elementwise tolerance |ours − ref| ≤ ATOL + RTOL·|ref| (fp32 on both sides).
@@ -174,6 +174,60 @@ fn dual_dpt_chunking_has_no_effect() -> Result<()> {
     let out = head.forward(&feats, ph, pw, h, w)?;
     compare("chunked depth", &out.depth, &f.get("depth")?)?;
     compare("chunked ray", &out.ray, &f.get("ray")?)?;
+    Ok(())
+}
+
+/// With `UpsampleMode::Matmul` the head still matches the reference and is differentiable end to end: the gradient
+/// w.r.t. the input features agrees with a central finite difference along a random direction.
+#[test]
+fn dual_dpt_matmul_upsample_matches_reference_and_has_gradients() -> Result<()> {
+    let f = Fixture::load("anyview")?;
+    let mut cfg = f.dpt_config("model.head")?;
+    cfg.upsample = UpsampleMode::Matmul;
+    let head = DualDpt::new(f.vb()?.pp("model.head"), &cfg)?;
+    let (feats, [ph, pw, h, w]) = f.head_inputs("")?;
+    // One view keeps the finite differences cheap.
+    let feats: Vec<Tensor> = feats.iter().map(|t| t.narrow(0, 0, 1)).collect::<candle_core::Result<_>>()?;
+    let out = head.forward(&feats, ph, pw, h, w)?;
+    compare("matmul upsample: depth", &out.depth, &f.get_b1("depth")?.narrow(0, 0, 1)?)?;
+    compare("matmul upsample: ray", &out.ray, &f.get_b1("ray")?.narrow(0, 0, 1)?)?;
+
+    // Gradient check in f64, where central differences are accurate.
+    let path = f.dir.join("model.safetensors");
+    // SAFETY: read-only mapping of a committed fixture.
+    let vb64 = unsafe { VarBuilder::from_mmaped_safetensors(&[path], DType::F64, &Device::Cpu)? };
+    let head = DualDpt::new(vb64.pp("model.head"), &cfg)?;
+    let feats: Vec<Tensor> = feats.iter().map(|t| t.to_dtype(DType::F64)).collect::<candle_core::Result<_>>()?;
+    let loss = |fs: &[Tensor]| -> Result<Tensor> {
+        let o = head.forward(fs, ph, pw, h, w)?;
+        Ok((o.depth.log()?.mean_all()? + o.ray.mean_all()? + o.ray_conf.mean_all()? + o.depth_conf.mean_all()?)?)
+    };
+    let var = Var::from_tensor(&feats[0])?;
+    let with_var = [var.as_tensor().clone(), feats[1].clone(), feats[2].clone(), feats[3].clone()];
+    let grads = loss(&with_var)?.backward()?;
+    let g = grads.get(var.as_tensor()).context("no gradient reached the head input")?;
+    for seed in 0..3u64 {
+        // Seeded random unit direction.
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
+        let n = feats[0].elem_count();
+        let v: Vec<f64> = (0..n).map(|_| rand::Rng::random::<f64>(&mut rng) - 0.5).collect();
+        let dir = Tensor::from_vec(v, feats[0].dims(), &Device::Cpu)?;
+        let dir = (&dir / dir.sqr()?.sum_all()?.sqrt()?.to_scalar::<f64>()?)?;
+        let analytic = (g * &dir)?.sum_all()?.to_scalar::<f64>()?;
+        let eps = 1e-6;
+        let at = |t: f64| -> Result<f64> {
+            let shifted = (&feats[0] + (&dir * t)?)?;
+            let fs = [shifted, feats[1].clone(), feats[2].clone(), feats[3].clone()];
+            Ok(loss(&fs)?.to_scalar::<f64>()?)
+        };
+        let numeric = (at(eps)? - at(-eps)?) / (2.0 * eps);
+        println!("directional derivative {seed}: analytic {analytic:.6e}, finite difference {numeric:.6e}");
+        ensure!(analytic.abs() > 1e-6, "gradient is zero along a random direction");
+        ensure!(
+            (analytic - numeric).abs() <= 5e-4 * numeric.abs().max(analytic.abs()),
+            "analytic {analytic} vs finite difference {numeric}"
+        );
+    }
     Ok(())
 }
 

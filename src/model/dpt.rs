@@ -4,8 +4,9 @@
 //! UV positional embedding. The mono sky filling (spec b.4 step 4) and the nested metric combination (spec f.3) are
 //! post-processing functions at the end of this file.
 //!
-//! Everything is written with differentiable candle ops (hand-written LayerNorm, conv2d, conv_transpose2d) except the
-//! bilinear upsample, which lives in `upsample_bilinear_ac` alone so it can be swapped for a matmul form later.
+//! Everything is written with differentiable candle ops (hand-written LayerNorm, conv2d, conv_transpose2d). The
+//! bilinear upsample lives in `upsample_bilinear_ac` alone: candle's fused op (fast, no backward in candle 0.11.1)
+//! or, with `UpsampleMode::Matmul`, the differentiable `Mh·X·Mwᵀ` form.
 
 use anyhow::{bail, ensure, Context};
 use candle_core::{DType, Device, Module, Tensor};
@@ -39,11 +40,23 @@ pub struct DptConfig {
     pub patch_size: usize,
     /// Views processed at once along B·S (the reference uses 8); has no numerical effect.
     pub chunk_size: usize,
+    /// How the bilinear upsamples run (inference: `Native`; gradients through the head: `Matmul`).
+    pub upsample: UpsampleMode,
+}
+
+/// Implementation of the bilinear (align_corners=True) upsamples.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum UpsampleMode {
+    /// candle's `upsample_bilinear2d`: fast, but candle 0.11.1 has no backward for it.
+    #[default]
+    Native,
+    /// `Mh·X·Mwᵀ` with fixed interpolation matrices: differentiable, costs O(h·H·W) per channel.
+    Matmul,
 }
 
 impl DptConfig {
     pub fn new(dim_in: usize, features: usize, out_channels: [usize; 4], output_dim: usize) -> Self {
-        Self { dim_in, features, out_channels, output_dim, patch_size: 14, chunk_size: 8 }
+        Self { dim_in, features, out_channels, output_dim, patch_size: 14, chunk_size: 8, upsample: UpsampleMode::Native }
     }
 
     fn validate(&self) -> anyhow::Result<()> {
@@ -85,11 +98,34 @@ impl DiffLayerNorm {
     }
 }
 
-/// Bilinear resize with `align_corners=True` of an NCHW map. The single place that upsamples, so that it can become
-/// the differentiable `Mh·X·Mwᵀ` formulation (candle 0.11.1 has no backward for `upsample_bilinear2d`).
-pub fn upsample_bilinear_ac(x: &Tensor, h: usize, w: usize) -> candle_core::Result<Tensor> {
-    // candle's identity shortcut copies the raw buffer, so hand it a contiguous tensor.
-    x.contiguous()?.upsample_bilinear2d(h, w, true)
+/// Bilinear resize with `align_corners=True` of an NCHW map to h×w: the single place that upsamples.
+pub fn upsample_bilinear_ac(x: &Tensor, h: usize, w: usize, mode: UpsampleMode) -> candle_core::Result<Tensor> {
+    match mode {
+        // candle's identity shortcut copies the raw buffer, so hand it a contiguous tensor.
+        UpsampleMode::Native => x.contiguous()?.upsample_bilinear2d(h, w, true),
+        UpsampleMode::Matmul => {
+            let (n, c, hi, wi) = x.dims4()?;
+            let mw_t = bilinear_matrix(wi, w, x.device())?.t()?.to_dtype(x.dtype())?; // [wi, w]
+            let mh = bilinear_matrix(hi, h, x.device())?.to_dtype(x.dtype())?; // [h, hi]
+            let y = x.reshape((n * c * hi, wi))?.matmul(&mw_t)?.reshape((n * c, hi, w))?;
+            mh.broadcast_matmul(&y)?.reshape((n, c, h, w))
+        }
+    }
+}
+
+/// [n_out, n_in] linear-interpolation matrix of a 1-D resize with align_corners=True.
+fn bilinear_matrix(n_in: usize, n_out: usize, device: &Device) -> candle_core::Result<Tensor> {
+    let mut m = vec![0f32; n_out * n_in];
+    let scale = if n_out > 1 { (n_in - 1) as f64 / (n_out - 1) as f64 } else { 0.0 };
+    for o in 0..n_out {
+        let src = scale * o as f64;
+        let i0 = (src.floor() as usize).min(n_in - 1);
+        let i1 = (i0 + 1).min(n_in - 1);
+        let frac = (src - i0 as f64).clamp(0.0, 1.0);
+        m[o * n_in + i0] += (1.0 - frac) as f32;
+        m[o * n_in + i1] += frac as f32;
+    }
+    Tensor::from_vec(m, (n_out, n_in), device)
 }
 
 /// `torch.linspace(start, end, steps)` in f32, including its two-sided evaluation (first half from `start`, second
@@ -326,7 +362,13 @@ impl FusionBlock {
     }
 
     /// `size = None` doubles the resolution (the reference's scale_factor 2).
-    fn forward(&self, top: &Tensor, lateral: Option<&Tensor>, size: Option<(usize, usize)>) -> candle_core::Result<Tensor> {
+    fn forward(
+        &self,
+        top: &Tensor,
+        lateral: Option<&Tensor>,
+        size: Option<(usize, usize)>,
+        up: UpsampleMode,
+    ) -> candle_core::Result<Tensor> {
         let y = match (&self.rcu1, lateral) {
             (Some(rcu1), Some(lat)) => (top + rcu1.forward(lat)?)?,
             _ => top.clone(),
@@ -334,7 +376,7 @@ impl FusionBlock {
         let y = self.rcu2.forward(&y)?;
         let (_, _, h, w) = y.dims4()?;
         let (th, tw) = size.unwrap_or((2 * h, 2 * w));
-        self.out_conv.forward(&upsample_bilinear_ac(&y, th, tw)?)
+        self.out_conv.forward(&upsample_bilinear_ac(&y, th, tw, up)?)
     }
 }
 
@@ -354,12 +396,12 @@ impl FusionChain {
     }
 
     /// `rn` = [l1_rn, l2_rn, l3_rn, l4_rn]. Returns the pyramid [r4, r3, r2, r1] (coarse to fine).
-    fn forward(&self, rn: &[Tensor]) -> candle_core::Result<Vec<Tensor>> {
+    fn forward(&self, rn: &[Tensor], up: UpsampleMode) -> candle_core::Result<Vec<Tensor>> {
         let hw = |t: &Tensor| t.dims4().map(|(_, _, h, w)| (h, w));
-        let r4 = self.blocks[3].forward(&rn[3], None, Some(hw(&rn[2])?))?;
-        let r3 = self.blocks[2].forward(&r4, Some(&rn[2]), Some(hw(&rn[1])?))?;
-        let r2 = self.blocks[1].forward(&r3, Some(&rn[1]), Some(hw(&rn[0])?))?;
-        let r1 = self.blocks[0].forward(&r2, Some(&rn[0]), None)?;
+        let r4 = self.blocks[3].forward(&rn[3], None, Some(hw(&rn[2])?), up)?;
+        let r3 = self.blocks[2].forward(&r4, Some(&rn[2]), Some(hw(&rn[1])?), up)?;
+        let r2 = self.blocks[1].forward(&r3, Some(&rn[1]), Some(hw(&rn[0])?), up)?;
+        let r1 = self.blocks[0].forward(&r2, Some(&rn[0]), None, up)?;
         Ok(vec![r4, r3, r2, r1])
     }
 }
@@ -575,14 +617,15 @@ impl DualDpt {
 
     fn forward_chunk(&self, feats: &[Tensor], g: &ImageGeom, trace: &mut Option<Trace>) -> anyhow::Result<Vec<Tensor>> {
         let rn = self.stages.forward(feats, g, trace)?;
-        let main = self.main.forward(&rn)?;
-        let aux = self.aux.forward(&rn)?;
+        let up = self.cfg.upsample;
+        let main = self.main.forward(&rn, up)?;
+        let aux = self.aux.forward(&rn, up)?;
         record_pyramid(trace, &main, "");
         record_pyramid(trace, &aux, "_aux");
 
         // Depth branch: neck -> full-resolution upsample -> UV -> output_conv2.
         let m = self.output_conv1.forward(&main[3])?;
-        let m = add_pos_embed(&upsample_bilinear_ac(&m, g.h, g.w)?, g.h, g.w)?;
+        let m = add_pos_embed(&upsample_bilinear_ac(&m, g.h, g.w, up)?, g.h, g.w)?;
         let logits = self.output_conv2.forward(&m)?;
         let depth = channel(&logits, 0)?.exp()?;
         let depth_conf = (channel(&logits, 1)?.exp()? + 1.0)?;
@@ -669,10 +712,10 @@ impl Dpt {
             let mut trace = traced.then(Trace::new);
             let chunk = narrow_all(feats, s0, len)?;
             let rn = self.stages.forward(&chunk, &g, &mut trace)?;
-            let pyr = self.main.forward(&rn)?;
+            let pyr = self.main.forward(&rn, self.cfg.upsample)?;
             record_pyramid(&mut trace, &pyr, "");
             let m = self.output_conv1.forward(&pyr[3])?;
-            let m = upsample_bilinear_ac(&m, g.h, g.w)?;
+            let m = upsample_bilinear_ac(&m, g.h, g.w, self.cfg.upsample)?;
             let depth = channel(&self.output_conv2.forward(&m)?, 0)?.exp()?;
             let sky = channel(&self.sky_output_conv2.forward(&m)?, 0)?.relu()?;
             Ok((vec![depth, sky], trace))
@@ -771,10 +814,10 @@ impl GsDpt {
             let mut trace = traced.then(Trace::new);
             let chunk = narrow_all(feats, s0, len)?;
             let rn = self.stages.forward(&chunk, &g, &mut trace)?;
-            let pyr = self.main.forward(&rn)?;
+            let pyr = self.main.forward(&rn, self.cfg.upsample)?;
             record_pyramid(&mut trace, &pyr, "");
             let m = self.output_conv1.forward(&pyr[3])?;
-            let m = upsample_bilinear_ac(&m, g.h, g.w)?;
+            let m = upsample_bilinear_ac(&m, g.h, g.w, self.cfg.upsample)?;
             let m = (m + self.merge_images(&images.narrow(0, s0, len)?)?)?;
             let m = add_pos_embed(&m, g.h, g.w)?;
             let logits = self.output_conv2.forward(&m)?.permute((0, 2, 3, 1))?;
@@ -927,6 +970,17 @@ mod tests {
         let v = linspace_f32(-0.5, 0.5, 5);
         assert_eq!(v, vec![-0.5, -0.25, 0.0, 0.25, 0.5]);
         assert_eq!(linspace_f32(0.3, 0.7, 1), vec![0.3f32]);
+    }
+
+    #[test]
+    fn matmul_upsample_equals_native() {
+        for (hi, wi, ho, wo) in [(5, 5, 10, 10), (7, 4, 13, 9), (3, 4, 3, 4), (1, 2, 3, 5), (10, 10, 14, 14)] {
+            let x = Tensor::randn(0f32, 1.0, (2, 3, hi, wi), &Device::Cpu).unwrap();
+            let a = upsample_bilinear_ac(&x, ho, wo, UpsampleMode::Native).unwrap();
+            let b = upsample_bilinear_ac(&x, ho, wo, UpsampleMode::Matmul).unwrap();
+            let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(d < 1e-6, "{hi}x{wi} -> {ho}x{wo}: max diff {d}");
+        }
     }
 
     #[test]

@@ -297,6 +297,27 @@ def make_pipeline_refs(inputs: dict) -> list:
     return cases
 
 
+def make_pipeline_hashed(inputs: dict) -> list:
+    """The default process_res 504 (and 518) on the photo crops, all methods, views recorded as content hashes."""
+    cases = []
+    for names in (["moto"], ["astronaut"], ["chelsea", "coffee"]):
+        for res in (504, 518):
+            for method in ("upper_bound_resize", "upper_bound_crop", "lower_bound_resize", "lower_bound_crop"):
+                paths = [ROOT / inputs[n] for n in names]
+                ks = np.stack([synthetic_k(p, i) for i, p in enumerate(paths)])
+                x_u8, k_out = run_reference(paths, ks, res, method, uint8=True)
+                cases.append({
+                    "inputs": [inputs[n] for n in names],
+                    "process_res": res,
+                    "method": method,
+                    "shape": list(x_u8.shape),
+                    "view_hashes": [content_hash(x_u8[0, v].permute(1, 2, 0).contiguous().numpy()) for v in range(x_u8.shape[1])],
+                    "intrinsics_in": ks.tolist(),
+                    "intrinsics_out_f32": k_out.double().tolist(),
+                })
+    return cases
+
+
 def main():
     ROOT.mkdir(parents=True, exist_ok=True)
     inputs = make_inputs()
@@ -315,6 +336,7 @@ def main():
         "kernels": make_kernel_refs(inputs),
         "kernel_sweep": make_kernel_sweep(inputs),
         "pipeline": make_pipeline_refs(inputs),
+        "pipeline_hashed": make_pipeline_hashed(inputs),
     }
     write_atomic(ROOT / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
     total = sum(p.stat().st_size for p in ROOT.rglob("*") if p.is_file())

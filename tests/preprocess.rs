@@ -171,6 +171,34 @@ fn pipeline_matches_reference_input_processor() {
 }
 
 #[test]
+fn pipeline_at_default_resolution_matches_reference_hashes() {
+    let m = manifest();
+    let cases = m["pipeline_hashed"].as_array().unwrap();
+    assert!(cases.len() >= 24);
+    for (ci, case) in cases.iter().enumerate() {
+        let images: Vec<RgbImage> = case["inputs"].as_array().unwrap().iter().map(|p| fixture_image(p.as_str().unwrap())).collect();
+        let method: ResizeMethod = case["method"].as_str().unwrap().parse().unwrap();
+        let res = case["process_res"].as_u64().unwrap() as usize;
+        let k_in: Vec<[[f64; 3]; 3]> = case["intrinsics_in"].as_array().unwrap().iter().map(mat3).collect();
+        let p = preprocess(&images, Some(&k_in), res, method).unwrap();
+        let shape = usizes(&case["shape"]);
+        assert_eq!([1, p.images_u8.len(), 3, p.height, p.width], shape[..], "case {ci} ({method} {res}): shape");
+        for (v, h) in case["view_hashes"].as_array().unwrap().iter().enumerate() {
+            assert_eq!(content_hash(p.images_u8[v].as_raw()), h.as_str().unwrap(), "case {ci} ({method} {res}) view {v}");
+        }
+        let ks = p.intrinsics.unwrap();
+        for (k_ref, k) in case["intrinsics_out_f32"].as_array().unwrap().iter().zip(&ks) {
+            let k_ref = mat3(k_ref);
+            for r in 0..3 {
+                for c in 0..3 {
+                    assert_eq!(k[r][c] as f32, k_ref[r][c] as f32, "case {ci} K[{r}][{c}]");
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn normalisation_is_torchvision_op_order() {
     // ToTensor divides by 255 (not a multiply by 1/255), Normalize subtracts then divides, all in f32.
     let v = normalize_value(200, 1);

@@ -294,6 +294,20 @@ fn gs_dpt_and_adapter_match_reference() -> Result<()> {
         ensure!(t.dims() == r.dims(), "gs.{k}: shape {:?} vs reference {:?}", t.dims(), r.dims());
         compare(&format!("gs adapter: {k}"), t, &r)?;
     }
+
+    // A GT-alignment pose scale s multiplies the centres (camera centres and depths) and the scales; it is clamped to
+    // [1/3, 3] as in the reference, so 10 acts as 3.
+    let scaled = adapter.forward(
+        &cameras,
+        &f.get_b1("gs_small.depth")?,
+        &f.get_b1("gs_small.gs.raw")?,
+        &f.get_b1("gs_small.gs.raw_conf")?,
+        1,
+        Some(&[10.0]),
+    )?;
+    compare("gs adapter: means × 3", &scaled.means, &(&g.means * 3.0)?)?;
+    compare("gs adapter: scales × 3", &scaled.scales, &(&g.scales * 3.0)?)?;
+    compare("gs adapter: rotations (scaled)", &scaled.rotations, &g.rotations)?;
     Ok(())
 }
 

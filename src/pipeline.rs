@@ -181,7 +181,7 @@ impl Engine {
             sky: out.sky,
             extrinsics,
             intrinsics,
-            gaussians: None,
+            gaussians: out.gaussians,
             reference_view: out.reference_view,
             is_metric: self.model.is_metric(),
         };
@@ -224,30 +224,38 @@ fn from_rows3(k: &[[f64; 3]; 3]) -> Matrix3<f64> {
 }
 
 impl Run {
-    /// Writes the requested formats into `out_dir`; returns the written paths.
+    /// Writes the requested formats into `out_dir`; returns the written paths. Every payload is built
+    /// before the first file is written, so an export that cannot be made leaves no output at all.
     pub fn export(&self, out_dir: &Path, formats: &[ExportFormat], seed: u64) -> Result<Vec<PathBuf>> {
-        let mut written = Vec::new();
+        let pred = &self.prediction;
+        let mut payloads: Vec<(PathBuf, Vec<u8>)> = Vec::new();
         for f in formats {
             match f {
-                ExportFormat::Npz => {
-                    let p = out_dir.join("results.npz");
-                    export::npz::write_npz(&self.prediction, &p)?;
-                    written.push(p);
-                }
+                ExportFormat::Npz => {} // encoded straight to its file below
                 ExportFormat::Cameras => {
-                    let p = out_dir.join("cameras.json");
-                    export::cameras::write_cameras(&export::cameras::cameras_of(&self.prediction)?, &p)?;
-                    written.push(p);
+                    let cams = export::cameras::cameras_of(pred)?;
+                    payloads.push((out_dir.join("cameras.json"), serde_json::to_vec_pretty(&cams)?));
                 }
                 ExportFormat::Points => {
-                    let p = out_dir.join("points.ply");
                     let opts = export::points::PointsOptions { seed, ..Default::default() };
-                    let pts = export::points::colored_points(&self.prediction, &opts)?;
-                    export::points::write_points_ply(&pts, &p)?;
-                    written.push(p);
+                    let pts = export::points::colored_points(pred, &opts)?;
+                    payloads.push((out_dir.join("points.ply"), export::points::points_ply_bytes(&pts)));
                 }
-                ExportFormat::Gaussians => bail!("gs_ply export is not available yet"),
+                ExportFormat::Gaussians => {
+                    let splats = export::gaussians::to_splats(pred)?;
+                    payloads.push((out_dir.join("gaussians.ply"), splat_wgpu::ply::to_ply_bytes(&splats)?));
+                }
             }
+        }
+        let mut written = Vec::new();
+        if formats.contains(&ExportFormat::Npz) {
+            let p = out_dir.join("results.npz");
+            export::npz::write_npz(pred, &p)?;
+            written.push(p);
+        }
+        for (path, bytes) in payloads {
+            export::write_atomically(&path, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
+            written.push(path);
         }
         Ok(written)
     }

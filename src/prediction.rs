@@ -4,20 +4,7 @@ use candle_core::Tensor;
 use image::RgbImage;
 use nalgebra::{Matrix3, Matrix3x4};
 
-/// 3D Gaussians in world space (OpenCV axes), flattened over views, rows, columns.
-#[derive(Debug, Clone)]
-pub struct Gaussians {
-    /// [N, 3]
-    pub means: Tensor,
-    /// [N, 3] linear scales
-    pub scales: Tensor,
-    /// [N, 4] as the reference's adapter emits them (see `model::gs_adapter`)
-    pub rotations: Tensor,
-    /// [N, 3, d_sh] SH coefficients, colour-major
-    pub harmonics: Tensor,
-    /// [N] in [0, 1]
-    pub opacities: Tensor,
-}
+pub use crate::model::gs_adapter::Gaussians;
 
 #[derive(Debug, Clone)]
 pub struct Prediction {
@@ -42,6 +29,7 @@ pub struct Prediction {
     pub extrinsics: Option<Vec<Matrix3x4<f64>>>,
     /// pixel intrinsics of the processed size
     pub intrinsics: Option<Vec<Matrix3<f64>>>,
+    /// world-space Gaussians ([1, N, ...] tensors, see `model::gs_adapter`)
     pub gaussians: Option<Gaussians>,
     /// index (input order) of the view whose camera frame is the world frame
     pub reference_view: usize,

@@ -263,3 +263,27 @@ fn repo_id_resolves_from_the_hf_cache_offline() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(out.join("cameras.json").is_file());
 }
+
+#[test]
+fn gaussians_export_reads_back_as_a_3dgs_ply() {
+    let out = temp_dir("gs").join("out");
+    let o = reconstruct(&[&example(0), &example(1)], &tiny_model(), &out, &["--export", "gs_ply,cameras"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let g = splat_wgpu::ply::read_ply(&out.join("gaussians.ply")).unwrap();
+    // 2 views of 98x70 minus a 2-pixel border, minus the deepest 10 % of each view
+    let interior = 2 * (98 - 2 * 3) * (70 - 2 * 2);
+    assert!(g.len() > interior * 8 / 10 && g.len() <= interior, "{} Gaussians of {interior}", g.len());
+    assert!(g.means.iter().flatten().all(|v| v.is_finite()));
+    assert!(g.opacities.iter().all(|&o| (0.0..=1.0).contains(&o)));
+}
+
+#[test]
+fn exports_the_model_cannot_make_fail_before_writing_anything() {
+    let out = temp_dir("metric").join("out");
+    let o = reconstruct(&[&example(0)], &repo("fixtures/da3/metric"), &out, &["--export", "npz,cameras"]);
+    assert_clean_failure(&o, &out, &["no camera head"]);
+    let o = reconstruct(&[&example(0)], &tiny_model(), &out, &["--export", "npz", "--use-ray-pose"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = reconstruct(&[&example(0)], &repo("fixtures/da3/swiglu"), &out.join("gs"), &["--export", "gs_ply"]);
+    assert_clean_failure(&o, &out.join("gs"), &["no Gaussian head"]);
+}

@@ -261,3 +261,27 @@ fn bf16_checkpoints_load_into_f32_exactly() {
     let _ = std::fs::remove_dir_all(&root);
     assert_eq!(common::host(&outputs[0]), common::host(&outputs[1]));
 }
+
+#[test]
+fn gaussians_match_reference() {
+    let (model, reference) = load("anyview");
+    let images = reference.get("gs_small.input.images").unwrap().squeeze(0).unwrap();
+    let opts = NetOptions { infer_gs: true, ..NetOptions::default() };
+    let out = model.forward(&images, None, &opts, None).unwrap();
+    assert_close("depth", &out.depth, &reference.get("gs_small.depth").unwrap(), OUTPUT_TOL);
+    let (e, _) = cameras_tensors(&out);
+    assert_close("extrinsics", &e, &reference.get("gs_small.extrinsics").unwrap(), OUTPUT_TOL);
+    let raw = out.gaussians_raw.as_ref().unwrap();
+    assert_close("raw gs", &raw.raw_gs, &reference.get("gs_small.gs.raw").unwrap(), OUTPUT_TOL);
+    assert_close("raw gs conf", &raw.raw_gs_conf, &reference.get("gs_small.gs.raw_conf").unwrap(), OUTPUT_TOL);
+    let g = out.gaussians.as_ref().unwrap();
+    for (name, ours) in [
+        ("means", &g.means),
+        ("scales", &g.scales),
+        ("rotations", &g.rotations),
+        ("harmonics", &g.harmonics),
+        ("opacities", &g.opacities),
+    ] {
+        assert_close(name, ours, &reference.get(&format!("gs_small.gs.{name}")).unwrap(), OUTPUT_TOL);
+    }
+}

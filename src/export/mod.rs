@@ -2,6 +2,7 @@
 //! destination and renamed into place, so a failure never leaves a half-written output.
 
 pub mod cameras;
+pub mod gaussians;
 pub mod npz;
 pub mod points;
 

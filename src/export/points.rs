@@ -4,10 +4,7 @@
 
 use anyhow::{bail, Result};
 use rand::{rngs::StdRng, seq::index::sample, SeedableRng};
-use std::io::Write;
-use std::path::Path;
 
-use super::write_atomically;
 use crate::geometry::extrinsics::depth_to_world_points;
 use crate::prediction::Prediction;
 
@@ -77,23 +74,20 @@ pub fn colored_points(pred: &Prediction, opts: &PointsOptions) -> Result<Colored
 }
 
 /// Binary little-endian PLY with float x/y/z and uchar red/green/blue.
-pub fn write_points_ply(points: &ColoredPoints, dest: &Path) -> Result<()> {
-    write_atomically(dest, |tmp| {
-        let mut f = std::io::BufWriter::new(std::fs::File::create(tmp)?);
-        write!(
-            f,
-            "ply\nformat binary_little_endian 1.0\ncomment written by nodrift3r\nelement vertex {}\n\
-             property float x\nproperty float y\nproperty float z\n\
-             property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-            points.xyz.len()
-        )?;
-        for (p, c) in points.xyz.iter().zip(&points.rgb) {
-            for v in p {
-                f.write_all(&v.to_le_bytes())?;
-            }
-            f.write_all(c)?;
+pub fn points_ply_bytes(points: &ColoredPoints) -> Vec<u8> {
+    let mut out = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment written by nodrift3r\nelement vertex {}\n\
+         property float x\nproperty float y\nproperty float z\n\
+         property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
+        points.xyz.len()
+    )
+    .into_bytes();
+    out.reserve(points.xyz.len() * 15);
+    for (p, c) in points.xyz.iter().zip(&points.rgb) {
+        for v in p {
+            out.extend_from_slice(&v.to_le_bytes());
         }
-        f.flush()?;
-        Ok(())
-    })
+        out.extend_from_slice(c);
+    }
+    out
 }

@@ -11,11 +11,13 @@ use rand::{rngs::StdRng, SeedableRng};
 use super::backbone::Backbone;
 use super::camera::{decode_pose_encoding, encode_cameras, CameraDec, CameraEnc};
 use super::dpt::{mono_sky_fill, nested_combine, DptConfig, DualDpt, Dpt, GsDpt, GsDptOutput};
+use super::gs_adapter::{GaussianAdapter, GaussianAdapterConfig, Gaussians};
 use super::ref_view::RefViewStrategy;
 use super::Trace;
 use crate::config::{HeadConfig, HeadKind, ModelConfig, NetConfig};
 use crate::geometry::ray_pose::ray_pose_cameras;
 use crate::geometry::sampler::SeededSampler;
+use crate::geometry::umeyama::gs_pose_scale;
 
 /// The camera encoder of every release: 16 heads, 4 trunk blocks.
 const CAM_ENC_HEADS: usize = 16;
@@ -55,6 +57,8 @@ pub struct NetOutput {
     pub cameras: Option<Vec<Camera>>,
     pub reference_view: usize,
     pub gaussians_raw: Option<GsDptOutput>,
+    /// world-space Gaussians lifted from the depth and the predicted cameras (`infer_gs`)
+    pub gaussians: Option<Gaussians>,
     /// metric scale applied by the nested model
     pub scale_factor: Option<f64>,
     /// wall time per stage, in execution order
@@ -73,6 +77,7 @@ pub struct Da3Net {
     cam_dec: Option<CameraDec>,
     cam_enc: Option<CameraEnc>,
     gs_head: Option<GsDpt>,
+    gs_adapter: Option<GaussianAdapter>,
 }
 
 fn dpt_config(h: &HeadConfig, patch_size: usize) -> DptConfig {
@@ -93,7 +98,18 @@ impl Da3Net {
         let cam_enc =
             cfg.cam_enc.map(|d| CameraEnc::new(vb.pp("cam_enc"), d, CAM_ENC_HEADS, CAM_ENC_DEPTH)).transpose()?;
         let gs_head = cfg.gs_head.as_ref().map(|h| GsDpt::new(vb.pp("gs_head"), &dpt_config(h, p))).transpose()?;
-        Ok(Self { cfg: cfg.clone(), backbone, head, cam_dec, cam_enc, gs_head })
+        let gs_adapter = match &cfg.gs_adapter {
+            Some(a) if a.pred_color => bail!("gs_adapter.pred_color = true is not supported (no release uses it)"),
+            Some(a) => Some(GaussianAdapter::new(GaussianAdapterConfig {
+                sh_degree: a.sh_degree,
+                pred_offset_xy: a.pred_offset_xy,
+                pred_offset_depth: a.pred_offset_depth,
+                scale_min: a.scale_min,
+                scale_max: a.scale_max,
+            })?),
+            None => None,
+        };
+        Ok(Self { cfg: cfg.clone(), backbone, head, cam_dec, cam_enc, gs_head, gs_adapter })
     }
 
     pub fn config(&self) -> &NetConfig {
@@ -155,6 +171,7 @@ impl Da3Net {
                     cameras: None,
                     reference_view: bb.reference_view,
                     gaussians_raw: None,
+                    gaussians: None,
                     scale_factor: None,
                     timings: Vec::new(),
                 }
@@ -173,6 +190,7 @@ impl Da3Net {
                     cameras: None,
                     reference_view: bb.reference_view,
                     gaussians_raw: None,
+                    gaussians: None,
                     scale_factor: None,
                     timings: Vec::new(),
                 }
@@ -198,8 +216,21 @@ impl Da3Net {
         lap("pose", &mut timings);
 
         if opts.infer_gs {
-            let Some(gs) = &self.gs_head else { bail!("this model has no Gaussian head (only DA3-GIANT models do)") };
-            out.gaussians_raw = Some(gs.forward(&feats, images, ph, pw, h, w)?);
+            let (Some(gs), Some(adapter)) = (&self.gs_head, &self.gs_adapter) else {
+                bail!("this model has no Gaussian head (only DA3-GIANT models do)")
+            };
+            let cams = out.cameras.as_ref().context("the Gaussian head needs predicted cameras")?;
+            let raw = gs.forward(&feats, images, ph, pw, h, w)?;
+            // With known cameras, the reference rescales the lifted Gaussians by the Sim(3) scale between
+            // the given and the predicted poses.
+            let pose_scale = condition.and_then(|c| {
+                let given: Vec<_> = c.iter().map(|(e, _)| *e).collect();
+                let predicted: Vec<_> = cams.iter().map(|(e, _)| *e).collect();
+                gs_pose_scale(&given, &predicted)
+            });
+            let scales = pose_scale.map(|s| vec![s]);
+            out.gaussians = Some(adapter.forward(cams, &out.depth, &raw.raw_gs, &raw.raw_gs_conf, 1, scales.as_deref())?);
+            out.gaussians_raw = Some(raw);
             lap("gaussian head", &mut timings);
         }
         out.timings = timings;

@@ -863,7 +863,8 @@ pub fn quantile_subsampled<R: rand::Rng>(values: &[f32], q: f64, rng: &mut R) ->
     };
     ensure!(v.iter().all(|x| !x.is_nan()), "quantile input contains NaN");
     v.sort_by(|a, b| a.total_cmp(b));
-    // torch: rank = q·(n−1) in the input dtype, then lerp between the neighbours.
+    // rank = q·(n−1), then linear interpolation between the neighbours. torch.quantile agrees with this to within
+    // one f32 ulp (its internal rounding of rank/lerp is not reproduced).
     let rank = q * (v.len() - 1) as f64;
     let lo = rank.floor() as usize;
     let hi = rank.ceil() as usize;

@@ -60,7 +60,8 @@ impl DptConfig {
     }
 
     fn validate(&self) -> anyhow::Result<()> {
-        ensure!(self.features % 4 == 0 && self.features >= 8, "DptConfig: features {} must be a multiple of 4", self.features);
+        // features/2 carries a UV embedding (needs a multiple of 4) and GSDPT's merger starts at features/8.
+        ensure!(self.features % 8 == 0 && self.features > 0, "DptConfig: features {} must be a multiple of 8", self.features);
         ensure!(self.chunk_size > 0, "DptConfig: chunk_size must be positive");
         ensure!(self.patch_size > 0, "DptConfig: patch_size must be positive");
         for (j, oc) in self.out_channels.iter().enumerate() {
@@ -622,9 +623,12 @@ impl DualDpt {
         let aux = self.aux.forward(&rn, up)?;
         record_pyramid(trace, &main, "");
         record_pyramid(trace, &aux, "_aux");
+        // Free the coarse levels and stage maps early: the full-resolution branches below are the memory peak.
+        drop(rn);
 
         // Depth branch: neck -> full-resolution upsample -> UV -> output_conv2.
         let m = self.output_conv1.forward(&main[3])?;
+        drop(main);
         let m = add_pos_embed(&upsample_bilinear_ac(&m, g.h, g.w, up)?, g.h, g.w)?;
         let logits = self.output_conv2.forward(&m)?;
         let depth = channel(&logits, 0)?.exp()?;

@@ -127,3 +127,21 @@ fn backward_matches_cpu_reference() {
         check_backward(&g, &cam, &o, seed, &format!("seed {seed} deg {deg} aa {aa}"));
     }
 }
+
+/// Dense scenes: tile lists longer than one batch of 256 (forward) and many batches of 32 (backward), pixels
+/// that reach the transmittance stop, and whole tiles that finish early.
+#[test]
+fn dense_scene_multi_batch_and_early_stop() {
+    let (g, cam) = scene_for(31, 3000, 1, 64, 48, 1.0);
+    let o = RenderOptions { background: [0.9, 0.1, 0.5], ..Default::default() };
+    let out = check_forward(&g, &cam, &o, "dense");
+    let saturated = out.alpha.iter().filter(|&&a| a > 0.999).count();
+    eprintln!("dense: {saturated} pixels with alpha > 0.999 (transmittance stop)");
+    assert!(saturated > 100, "the dense scene should saturate many pixels");
+    let proj = cpu::project_all(&g, &cam, &o).unwrap();
+    let bins = cpu::raster::bin(&proj, cam.width, cam.height);
+    let longest = bins.lists.iter().map(|l| l.len()).max().unwrap();
+    eprintln!("dense: longest tile list {longest}");
+    assert!(longest > 512, "tile lists must span several batches");
+    check_backward(&g, &cam, &o, 31, "dense");
+}

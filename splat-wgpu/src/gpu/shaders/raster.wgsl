@@ -11,6 +11,9 @@
 var<workgroup> s_xy: array<vec2<f32>, 256>;
 var<workgroup> s_conic_op: array<vec4<f32>, 256>;
 var<workgroup> s_color_depth: array<vec4<f32>, 256>;
+// sigma beyond which alpha is surely below alpha_min: ln(o / alpha_min) plus a margin, so that the exact
+// test below still decides every case near the threshold (the CPU reference makes the same decisions).
+var<workgroup> s_sigma_skip: array<f32, 256>;
 var<workgroup> done_count: atomic<u32>;
 var<workgroup> s_flag: u32;
 
@@ -46,6 +49,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
             s_xy[li] = vec2<f32>(proj[o], proj[o + 1u]);
             s_conic_op[li] = vec4<f32>(proj[o + 2u], proj[o + 3u], proj[o + 4u], proj[o + 5u]);
             s_color_depth[li] = vec4<f32>(proj[o + 6u], proj[o + 7u], proj[o + 8u], proj[o + 9u]);
+            s_sigma_skip[li] = log(proj[o + 5u] / amin) + 1e-3;
         }
         workgroupBarrier();
         let count = min(256u, end - base);
@@ -54,7 +58,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
             let delta = s_xy[k] - pix;
             let co = s_conic_op[k];
             let sigma = 0.5 * (co.x * delta.x * delta.x + co.z * delta.y * delta.y) + co.y * delta.x * delta.y;
-            if (sigma < 0.0) { continue; }
+            if (sigma < 0.0 || sigma > s_sigma_skip[k]) { continue; }
             let alpha = min(amax, co.w * exp(-sigma));
             if (alpha < amin) { continue; }
             let next_t = tr * (1.0 - alpha);

@@ -1,6 +1,9 @@
-// Backward of the compositing, tile-parallel: each pixel replays its Gaussians back to front (recovering T by
-// division) and adds its share of every Gaussian's 2D gradient with float atomics into grad2d (stride 10:
-// xy, conic abc, opacity, rgb, depth).
+// Backward of the compositing, tile-parallel. One workgroup per tile; its 256 threads form 8 groups of 32,
+// each group owning 32 pixels of the tile. Gaussians are taken in batches of 32 from the back; in a batch,
+// thread t of a group owns Gaussian t and meets pixel p at step p + t (diagonal schedule), so every pixel
+// still sees the batch back to front while each thread sums its Gaussian's gradient over the group's
+// pixels in registers. T is recovered by division. One float atomic per gradient component per thread
+// and batch goes to grad2d (stride 10: xy, conic abc, opacity, rgb, depth).
 @group(0) @binding(0) var<uniform> frame: Frame;
 @group(0) @binding(1) var<storage, read> proj: array<f32>;
 @group(0) @binding(2) var<storage, read> isect_gid: array<u32>;
@@ -9,54 +12,68 @@
 @group(0) @binding(5) var<storage, read> grad_out: array<f32>;   // per pixel: rgb, alpha, depth
 // binding 6 (grad2d) and add_grad() are prepended by the host: native atomic<f32> or a CAS loop.
 
-var<workgroup> s_xy: array<vec2<f32>, 256>;
-var<workgroup> s_conic_op: array<vec4<f32>, 256>;
-var<workgroup> s_color_depth: array<vec4<f32>, 256>;
-var<workgroup> s_gid: array<u32, 256>;
+const BATCH: u32 = 32u;
+
+// Per pixel of the tile: current T, the running sum behind it, and the pixel's constants.
+var<workgroup> px_t: array<f32, 256>;
+var<workgroup> px_s: array<f32, 256>;
+var<workgroup> px_last: array<u32, 256>;
+var<workgroup> px_g: array<vec4<f32>, 256>;     // g_rgb, g_depth
+var<workgroup> px_tail: array<f32, 256>;
+// The batch's Gaussians.
+var<workgroup> s_xy: array<vec2<f32>, BATCH>;
+var<workgroup> s_conic_op: array<vec4<f32>, BATCH>;
+var<workgroup> s_color_depth: array<vec4<f32>, BATCH>;
+var<workgroup> s_gid: array<u32, BATCH>;
 var<workgroup> max_last: atomic<u32>;
 var<workgroup> s_flag: u32;
 
 @compute @workgroup_size(256)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
-    let px = wg.x * TILE + li % TILE;
-    let py = (frame.band.x + wg.y) * TILE + li / TILE;
-    let inside = px < frame.dims.x && py < frame.dims.y;
     let t = wg.y * frame.dims.z + wg.x;
     let start = ranges[2u * t];
     let end = ranges[2u * t + 1u];
-    let pix = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
     let amin = frame.opt.y;
     let amax = frame.opt.z;
-    var tr = 1.0;
-    var last = 0u;
-    var g_c = vec3<f32>(0.0);
-    var g_a = 0.0;
-    var g_d = 0.0;
-    if (inside) {
-        let p = py * frame.dims.x + px;
-        tr = bitcast<f32>(state[2u * p]);
-        last = state[2u * p + 1u];
-        g_c = vec3<f32>(grad_out[5u * p], grad_out[5u * p + 1u], grad_out[5u * p + 2u]);
-        g_a = grad_out[5u * p + 3u];
-        g_d = grad_out[5u * p + 4u];
+    // This thread's own pixel: load its state into workgroup memory.
+    {
+        let px = wg.x * TILE + li % TILE;
+        let py = (frame.band.x + wg.y) * TILE + li / TILE;
+        var tr = 1.0;
+        var last = 0u;
+        var g = vec4<f32>(0.0);
+        var g_a = 0.0;
+        if (px < frame.dims.x && py < frame.dims.y) {
+            let p = py * frame.dims.x + px;
+            tr = bitcast<f32>(state[2u * p]);
+            last = state[2u * p + 1u];
+            g = vec4<f32>(grad_out[5u * p], grad_out[5u * p + 1u], grad_out[5u * p + 2u], grad_out[5u * p + 4u]);
+            g_a = grad_out[5u * p + 3u];
+        }
+        px_t[li] = tr;
+        px_s[li] = 0.0;
+        px_last[li] = last;
+        px_g[li] = g;
+        px_tail[li] = dot(g.xyz, frame.bg.xyz) * tr - g_a * tr;
+        if (li == 0u) { atomicStore(&max_last, 0u); }
+        workgroupBarrier();
+        atomicMax(&max_last, last);
     }
-    let t_n = tr;
-    let tail = dot(g_c, frame.bg.xyz) * t_n - g_a * t_n;
-    var s_c = 0.0;
-    if (li == 0u) { atomicStore(&max_last, 0u); }
-    workgroupBarrier();
-    atomicMax(&max_last, last);
     workgroupBarrier();
     if (li == 0u) { s_flag = atomicLoad(&max_last); }
-    let stop = workgroupUniformLoad(&s_flag);
-    let nb = (end - start + 255u) / 256u;
-    for (var bb = 0u; bb < nb; bb++) {
-        let base = start + (nb - 1u - bb) * 256u;
-        if (base >= stop) { continue; }
-        let idx = base + li;
+    let stop = min(workgroupUniformLoad(&s_flag), end);
+    if (stop <= start) { return; }
+    let group = li / BATCH;
+    let lane = li % BATCH;
+    // Batches [lo, hi) from the back of the used part of the range.
+    var hi = stop;
+    loop {
+        if (hi <= start) { break; }
+        let lo = max(start, select(0u, hi - BATCH, hi >= BATCH));
+        let count = hi - lo;
         workgroupBarrier();
-        if (idx < end) {
-            let gid = isect_gid[idx];
+        if (li < count) {
+            let gid = isect_gid[hi - 1u - li];  // lane 0 = back-most
             let o = gid * PROJ_STRIDE;
             s_gid[li] = gid;
             s_xy[li] = vec2<f32>(proj[o], proj[o + 1u]);
@@ -64,41 +81,65 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
             s_color_depth[li] = vec4<f32>(proj[o + 6u], proj[o + 7u], proj[o + 8u], proj[o + 9u]);
         }
         workgroupBarrier();
-        let count = min(256u, end - base);
-        for (var kk = count; kk > 0u; kk--) {
-            let k = kk - 1u;
-            if (base + k >= last) { continue; }
-            let delta = s_xy[k] - pix;
-            let co = s_conic_op[k];
-            let sigma = 0.5 * (co.x * delta.x * delta.x + co.z * delta.y * delta.y) + co.y * delta.x * delta.y;
-            if (sigma < 0.0) { continue; }
-            let vis = exp(-sigma);
-            let raw = co.w * vis;
-            let alpha = min(amax, raw);
-            if (alpha < amin) { continue; }
-            let one_m = 1.0 - alpha;
-            let tj = tr / one_m;
-            let w = alpha * tj;
-            let cd = s_color_depth[k];
-            let used = max(cd.xyz, vec3<f32>(0.0));
-            let gb = s_gid[k] * 10u;
-            for (var ch = 0u; ch < 3u; ch++) {
-                if (cd[ch] > 0.0) { add_grad(gb + 6u + ch, g_c[ch] * w); }
+        let j = hi - 1u - lane;  // index of this lane's Gaussian in the intersection list
+        let mine = lane < count;
+        var xy = vec2<f32>(0.0);
+        var co = vec4<f32>(0.0);
+        var cd = vec4<f32>(0.0);
+        if (mine) { xy = s_xy[lane]; co = s_conic_op[lane]; cd = s_color_depth[lane]; }
+        let used = max(cd.xyz, vec3<f32>(0.0));
+        var g_xy = vec2<f32>(0.0);
+        var g_con = vec3<f32>(0.0);
+        var g_op = 0.0;
+        var g_col = vec3<f32>(0.0);
+        var g_dep = 0.0;
+        var touched = false;
+        for (var step = 0u; step < 2u * BATCH - 1u; step++) {
+            if (mine && step >= lane && step - lane < BATCH) {
+                let q = group * BATCH + (step - lane);  // pixel index in the tile
+                if (j < px_last[q]) {
+                    let pix = vec2<f32>(f32(wg.x * TILE + q % TILE) + 0.5, f32((frame.band.x + wg.y) * TILE + q / TILE) + 0.5);
+                    let delta = xy - pix;
+                    let sigma = 0.5 * (co.x * delta.x * delta.x + co.z * delta.y * delta.y) + co.y * delta.x * delta.y;
+                    let vis = exp(-sigma);
+                    let raw = co.w * vis;
+                    let alpha = min(amax, raw);
+                    if (sigma >= 0.0 && alpha >= amin) {
+                        touched = true;
+                        let one_m = 1.0 - alpha;
+                        let tj = px_t[q] / one_m;
+                        let w = alpha * tj;
+                        let g = px_g[q];
+                        g_col += select(vec3<f32>(0.0), g.xyz * w, cd.xyz > vec3<f32>(0.0));
+                        g_dep += g.w * w;
+                        let own = dot(g.xyz, used) + g.w * cd.w;
+                        let g_alpha = tj * own - (px_s[q] + px_tail[q]) / one_m;
+                        px_s[q] = px_s[q] + own * w;
+                        px_t[q] = tj;
+                        if (raw <= amax) {
+                            g_op += vis * g_alpha;
+                            let g_s = -raw * g_alpha;
+                            g_con += vec3<f32>(0.5 * g_s * delta.x * delta.x, g_s * delta.x * delta.y, 0.5 * g_s * delta.y * delta.y);
+                            g_xy += g_s * vec2<f32>(co.x * delta.x + co.y * delta.y, co.y * delta.x + co.z * delta.y);
+                        }
+                    }
+                }
             }
-            add_grad(gb + 9u, g_d * w);
-            let own = dot(g_c, used) + g_d * cd.w;
-            let g_alpha = tj * own - (s_c + tail) / one_m;
-            s_c += own * w;
-            tr = tj;
-            if (raw <= amax) {
-                add_grad(gb + 5u, vis * g_alpha);
-                let g_s = -raw * g_alpha;
-                add_grad(gb + 2u, 0.5 * g_s * delta.x * delta.x);
-                add_grad(gb + 3u, g_s * delta.x * delta.y);
-                add_grad(gb + 4u, 0.5 * g_s * delta.y * delta.y);
-                add_grad(gb, g_s * (co.x * delta.x + co.y * delta.y));
-                add_grad(gb + 1u, g_s * (co.y * delta.x + co.z * delta.y));
-            }
+            workgroupBarrier();
         }
+        if (touched) {
+            let gb = s_gid[lane] * 10u;
+            add_grad(gb, g_xy.x);
+            add_grad(gb + 1u, g_xy.y);
+            add_grad(gb + 2u, g_con.x);
+            add_grad(gb + 3u, g_con.y);
+            add_grad(gb + 4u, g_con.z);
+            add_grad(gb + 5u, g_op);
+            add_grad(gb + 6u, g_col.x);
+            add_grad(gb + 7u, g_col.y);
+            add_grad(gb + 8u, g_col.z);
+            add_grad(gb + 9u, g_dep);
+        }
+        hi = lo;
     }
 }

@@ -5,10 +5,10 @@
 //! front; at block `alt_start` token 0 of every view becomes a camera token.
 
 use candle_core::{Device, Module, Result, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+use candle_nn::VarBuilder;
 
 use super::block::{Block, BlockOptions};
-use super::ops::LayerNorm;
+use super::ops::{Conv2d, LayerNorm};
 use super::ref_view::{select_reference_view, RefViewStrategy};
 use super::rope::RopeTables;
 use super::Trace;
@@ -56,8 +56,7 @@ impl Backbone {
     pub fn new(vb: VarBuilder, cfg: &BackboneConfig) -> Result<Self> {
         let d = cfg.embed_dim;
         let grid = cfg.img_size / cfg.patch_size;
-        let conv_cfg = Conv2dConfig { stride: cfg.patch_size, ..Default::default() };
-        let patch_embed = candle_nn::conv2d(3, d, cfg.patch_size, conv_cfg, vb.pp("patch_embed.proj"))?;
+        let patch_embed = Conv2d::new(vb.pp("patch_embed.proj"), 3, d, cfg.patch_size, cfg.patch_size, 0, true)?;
         let blocks = (0..cfg.depth)
             .map(|i| {
                 let o = BlockOptions {

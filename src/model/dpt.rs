@@ -10,7 +10,9 @@
 
 use anyhow::{bail, ensure, Context};
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::ops::{Conv2d, PatchConvTranspose2d};
 
 /// LayerNorm epsilon of every norm inside the heads (PyTorch default).
 pub const HEAD_LN_EPS: f64 = 1e-5;
@@ -199,12 +201,7 @@ fn add_pos_embed(x: &Tensor, img_h: usize, img_w: usize) -> anyhow::Result<Tenso
 }
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, bias: bool, vb: VarBuilder) -> candle_core::Result<Conv2d> {
-    let cfg = Conv2dConfig { padding: k / 2, stride, ..Default::default() };
-    if bias {
-        candle_nn::conv2d(cin, cout, k, cfg, vb)
-    } else {
-        candle_nn::conv2d_no_bias(cin, cout, k, cfg, vb)
-    }
+    Conv2d::new(vb, cin, cout, k, stride, k / 2, bias)
 }
 
 // ------------------------------------------------------------------------------------------------------------------
@@ -214,17 +211,14 @@ fn conv(cin: usize, cout: usize, k: usize, stride: usize, bias: bool, vb: VarBui
 /// Per-stage spatial resize (x4, x2, x1, /2 relative to the patch grid).
 #[derive(Clone, Debug)]
 enum Resize {
-    Up(ConvTranspose2d),
+    Up(PatchConvTranspose2d),
     Identity,
     Down(Conv2d),
 }
 
 impl Resize {
     fn new(stage: usize, ch: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        let up = |k: usize| {
-            let cfg = ConvTranspose2dConfig { padding: 0, output_padding: 0, stride: k, dilation: 1 };
-            candle_nn::conv_transpose2d(ch, ch, k, cfg, vb.clone()).map(Resize::Up)
-        };
+        let up = |k: usize| PatchConvTranspose2d::new(vb.clone(), ch, ch, k).map(Resize::Up);
         match stage {
             0 => up(4),
             1 => up(2),

@@ -112,3 +112,139 @@ mod tests {
         candle_core::cpu::erf::erf_f64(x)
     }
 }
+
+/// Elements of one im2col tile (f32): bounds the scratch memory of a convolution.
+const IM2COL_TILE_ELEMS: usize = 8 * 1024 * 1024;
+
+/// 2D convolution with PyTorch's weight layout [out, in, k, k]. On the CPU it runs as im2col + one
+/// matrix product per tile of output rows (candle's direct CPU convolution reached ~12 GFLOP/s here,
+/// a third of its matmul); elsewhere it is candle's conv2d.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+}
+
+impl Conv2d {
+    pub fn new(vb: VarBuilder, c_in: usize, c_out: usize, kernel: usize, stride: usize, padding: usize, bias: bool) -> Result<Self> {
+        let weight = vb.get((c_out, c_in, kernel, kernel), "weight")?;
+        let bias = if bias { Some(vb.get(c_out, "bias")?) } else { None };
+        Ok(Self { weight, bias, kernel, stride, padding })
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    fn forward_candle(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        }
+    }
+
+    fn forward_im2col(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let (k, s, p) = (self.kernel, self.stride, self.padding);
+        let ho = (h + 2 * p - k) / s + 1;
+        let wo = (w + 2 * p - k) / s + 1;
+        let c_out = self.weight.dim(0)?;
+        let w2 = self.weight.reshape((c_out, c * k * k))?;
+        let x = x.contiguous()?;
+        let data = x.flatten_all()?.to_vec1::<f32>()?;
+        let rows_per_tile = (IM2COL_TILE_ELEMS / (c * k * k * wo).max(1)).clamp(1, ho);
+        let mut images = Vec::with_capacity(n);
+        for img in data.chunks_exact(c * h * w) {
+            let mut tiles = Vec::new();
+            let mut r0 = 0;
+            while r0 < ho {
+                let rows = rows_per_tile.min(ho - r0);
+                let cols = im2col(img, c, h, w, k, s, p, wo, r0, rows);
+                let cols = Tensor::from_vec(cols, (c * k * k, rows * wo), x.device())?;
+                tiles.push(w2.matmul(&cols)?.reshape((c_out, rows, wo))?);
+                r0 += rows;
+            }
+            images.push(if tiles.len() == 1 { tiles.pop().unwrap() } else { Tensor::cat(&tiles, 1)? });
+        }
+        let y = Tensor::stack(&images, 0)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // The im2col path records no gradient through the unfold; training keeps candle's op.
+        let fast = x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !x.track_op() && !self.weight.track_op();
+        if fast {
+            self.forward_im2col(x)
+        } else {
+            self.forward_candle(x)
+        }
+    }
+}
+
+/// Unfolds output rows `r0 .. r0 + rows` of one [c, h, w] image into [c*k*k, rows*wo] (zero padding).
+#[allow(clippy::too_many_arguments)]
+fn im2col(img: &[f32], c: usize, h: usize, w: usize, k: usize, s: usize, p: usize, wo: usize, r0: usize, rows: usize) -> Vec<f32> {
+    use rayon::prelude::*;
+    let n_cols = rows * wo;
+    let mut out = vec![0f32; c * k * k * n_cols];
+    out.par_chunks_mut(k * k * n_cols).enumerate().for_each(|(ci, block)| {
+        let plane = &img[ci * h * w..(ci + 1) * h * w];
+        for ky in 0..k {
+            for kx in 0..k {
+                let dst = &mut block[(ky * k + kx) * n_cols..(ky * k + kx + 1) * n_cols];
+                for r in 0..rows {
+                    let iy = ((r0 + r) * s + ky) as isize - p as isize;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    let src_row = &plane[iy as usize * w..(iy as usize + 1) * w];
+                    let d = &mut dst[r * wo..(r + 1) * wo];
+                    for (xo, v) in d.iter_mut().enumerate() {
+                        let ix = (xo * s + kx) as isize - p as isize;
+                        if ix >= 0 && ix < w as isize {
+                            *v = src_row[ix as usize];
+                        }
+                    }
+                }
+            }
+        }
+    });
+    out
+}
+
+/// Transposed convolution with stride == kernel and no padding (the DPT x4 / x2 resize layers), weight
+/// layout [in, out, k, k]. Each input pixel paints its own k x k block, so it is one matrix product and
+/// a pixel shuffle; every op is differentiable. (candle's direct CPU kernel is far slower.)
+#[derive(Debug, Clone)]
+pub struct PatchConvTranspose2d {
+    weight: Tensor,
+    bias: Tensor,
+    kernel: usize,
+}
+
+impl PatchConvTranspose2d {
+    pub fn new(vb: VarBuilder, c_in: usize, c_out: usize, kernel: usize) -> Result<Self> {
+        Ok(Self { weight: vb.get((c_in, c_out, kernel, kernel), "weight")?, bias: vb.get(c_out, "bias")?, kernel })
+    }
+}
+
+impl Module for PatchConvTranspose2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let (_, c_out, k, _) = self.weight.dims4()?;
+        debug_assert_eq!(k, self.kernel);
+        let pixels = x.permute((0, 2, 3, 1))?.reshape((n * h * w, c))?;
+        let y = pixels.matmul(&self.weight.reshape((c, c_out * k * k))?)?; // [n*h*w, c_out*k*k]
+        let y = y.reshape((n, h, w, c_out, k, k))?.permute((0, 3, 1, 4, 2, 5))?; // [n, c_out, h, k, w, k]
+        y.reshape((n, c_out, h * k, w * k))?.broadcast_add(&self.bias.reshape((1, c_out, 1, 1))?)
+    }
+}

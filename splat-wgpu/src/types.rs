@@ -145,6 +145,22 @@ pub struct RenderOptions {
     pub max_intersections_per_pass: Option<usize>,
 }
 
+impl RenderOptions {
+    /// Rejects settings the pipeline cannot honour (depth keys need near > 0; the extent needs alpha_min > 0).
+    pub fn validate(&self) -> Result<()> {
+        if !(self.near > 0.0 && self.far > self.near) {
+            bail!("RenderOptions: need 0 < near < far (got near {}, far {})", self.near, self.far);
+        }
+        if !(self.alpha_min > 0.0 && self.alpha_min < self.alpha_max && self.alpha_max < 1.0) {
+            bail!("RenderOptions: need 0 < alpha_min < alpha_max < 1 (got {} and {})", self.alpha_min, self.alpha_max);
+        }
+        if !(self.eps2d >= 0.0 && self.extent_sigma > 0.0 && self.transmittance_min >= 0.0 && self.transmittance_min < 1.0) {
+            bail!("RenderOptions: eps2d, extent_sigma and transmittance_min are out of range");
+        }
+        Ok(())
+    }
+}
+
 impl Default for RenderOptions {
     fn default() -> Self {
         Self {

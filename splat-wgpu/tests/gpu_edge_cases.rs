@@ -71,6 +71,9 @@ fn bad_input_and_unknown_adapter_are_errors() {
     g.sh.pop();
     let err = r.render(&g, &cam, &RenderOptions::default()).unwrap_err();
     assert!(err.to_string().contains("sh"), "{err}");
+    let ok = scene(&mut rng, 4, 1, 0.5, false);
+    let err = r.render(&ok, &cam, &RenderOptions { near: -1.0, ..Default::default() }).unwrap_err();
+    assert!(err.to_string().contains("near"), "{err}");
     let e = Renderer::with_config(&RendererConfig { adapter: Some("no-such-adapter-xyz".into()), ..Default::default() }).err().unwrap();
     assert!(e.to_string().contains("matches no adapter"), "{e}");
 }

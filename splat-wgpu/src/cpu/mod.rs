@@ -12,6 +12,7 @@ use project::{CamConsts, CamGrad, Projected, ProjectedGrad};
 pub fn project_all<T: Real>(g: &GaussiansOf<T>, cam: &CameraOf<T>, o: &RenderOptions) -> Result<Vec<Projected<T>>> {
     g.validate()?;
     cam.validate()?;
+    o.validate()?;
     let c = CamConsts::new(cam, o);
     Ok((0..g.len()).map(|i| project::project(g, i, &c, o)).collect())
 }

@@ -125,6 +125,7 @@ impl Context {
     ) -> Result<(RenderOutput, Option<Gradients>)> {
         g.validate()?;
         cam.validate()?;
+        o.validate()?;
         let (w, h) = (cam.width, cam.height);
         let npix = (w * h) as usize;
         if let Some(go) = grad_out {

@@ -38,6 +38,12 @@ impl Renderer {
         *self.ctx.last_stats.lock().unwrap()
     }
 
+    /// The projection stage alone (means2d, conics, opacities, colours, depths, radii per Gaussian), read
+    /// back from the GPU; culled Gaussians have `valid == false`.
+    pub fn project(&self, g: &Gaussians, cam: &Camera, opts: &RenderOptions) -> Result<Vec<crate::cpu::project::Projected<f32>>> {
+        self.ctx.project_only(g, cam, opts)
+    }
+
     pub fn render(&self, g: &Gaussians, cam: &Camera, opts: &RenderOptions) -> Result<RenderOutput> {
         Ok(self.ctx.run(g, cam, opts, None)?.0)
     }

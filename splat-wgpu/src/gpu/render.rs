@@ -116,6 +116,68 @@ impl Context {
         }
     }
 
+    /// Runs only the projection and reads its per-Gaussian outputs back (for parity tests and debugging).
+    pub fn project_only(&self, g: &Gaussians, cam: &Camera, o: &RenderOptions) -> Result<Vec<crate::cpu::project::Projected<f32>>> {
+        g.validate()?;
+        cam.validate()?;
+        o.validate()?;
+        let n = g.len();
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let k = sh_coeffs(g.sh_degree);
+        let mut f = self.frame(cam, o, k, g.sh_degree);
+        let mut p = vec![0f32; n * PARAM_STRIDE];
+        for j in 0..n {
+            let d = &mut p[j * PARAM_STRIDE..(j + 1) * PARAM_STRIDE];
+            d[..3].copy_from_slice(&g.means[j]);
+            d[3..7].copy_from_slice(&g.quats_wxyz[j]);
+            d[7..10].copy_from_slice(&g.scales[j]);
+            d[10] = g.opacities[j];
+        }
+        let shv: Vec<f32> = g.sh.iter().flatten().copied().collect();
+        let params = self.storage_init("params", bytemuck::cast_slice(&p));
+        let sh = self.storage_init("sh", bytemuck::cast_slice(&shv));
+        let proj = self.storage("proj", n as u64 * PROJ_STRIDE * 4);
+        let keys = self.storage("depth keys", n as u64 * 4);
+        let vals = self.storage("depth ids", n as u64 * 4);
+        f.counts[0] = n as u32;
+        let u = self.uniform(&f);
+        let mut enc = self.encoder();
+        let bg = self.bind(&self.pipes.project_fwd, &[(0, &u), (1, &params), (2, &sh), (3, &proj), (4, &keys), (5, &vals)]);
+        self.dispatch(&mut enc, &self.pipes.project_fwd, &bg, (n as u32).div_ceil(256));
+        self.queue.submit([enc.finish()]);
+        let pv = to_f32s(&self.read(&proj, 0, n as u64 * PROJ_STRIDE * 4)?);
+        let tiles = [cam.width.div_ceil(TILE), cam.height.div_ceil(TILE)];
+        Ok((0..n)
+            .map(|i| {
+                let d = &pv[i * PROJ_STRIDE as usize..(i + 1) * PROJ_STRIDE as usize];
+                let valid = d[10] >= 0.0;
+                let t = TILE as f32;
+                let ct = |v: f32, hi: u32| if v <= 0.0 { 0 } else if v >= hi as f32 { hi } else { v as u32 };
+                crate::cpu::project::Projected {
+                    valid,
+                    xy: [d[0], d[1]],
+                    conic: [d[2], d[3], d[4]],
+                    opacity: d[5],
+                    color: [d[6], d[7], d[8]],
+                    depth: d[9],
+                    radius: [d[10], d[11]],
+                    tile_rect: if valid {
+                        [
+                            ct((d[0] / t - d[10] / t).floor(), tiles[0]),
+                            ct((d[0] / t + d[10] / t).ceil(), tiles[0]),
+                            ct((d[1] / t - d[11] / t).floor(), tiles[1]),
+                            ct((d[1] / t + d[11] / t).ceil(), tiles[1]),
+                        ]
+                    } else {
+                        [0; 4]
+                    },
+                }
+            })
+            .collect())
+    }
+
     pub fn run(
         &self,
         g: &Gaussians,

@@ -139,9 +139,39 @@ fn dense_scene_multi_batch_and_early_stop() {
     eprintln!("dense: {saturated} pixels with alpha > 0.999 (transmittance stop)");
     assert!(saturated > 100, "the dense scene should saturate many pixels");
     let proj = cpu::project_all(&g, &cam, &o).unwrap();
-    let bins = cpu::raster::bin(&proj, cam.width, cam.height);
+    let bins = cpu::raster::bin(&proj, cam.width, cam.height, &o);
     let longest = bins.lists.iter().map(|l| l.len()).max().unwrap();
     eprintln!("dense: longest tile list {longest}");
     assert!(longest > 512, "tile lists must span several batches");
     check_backward(&g, &cam, &o, 31, "dense");
+}
+
+/// The ellipse-tile test only drops pairs that cannot contribute: binning every Gaussian into every tile of its
+/// bounding rectangle gives the same image, bit for bit, and the test does drop pairs.
+#[test]
+fn tile_culling_is_conservative() {
+    for (seed, aa) in [(41u64, false), (42, true)] {
+        let (g, cam) = scene_for(seed, 800, 2, 90, 70, 1.0);
+        let o = RenderOptions { antialiased: aa, background: [0.2, 0.4, 0.6], ..Default::default() };
+        let proj = cpu::project_all(&g, &cam, &o).unwrap();
+        let culled = cpu::raster::bin(&proj, cam.width, cam.height, &o);
+        let mut full = cpu::raster::Bins { tiles_x: culled.tiles_x, tiles_y: culled.tiles_y, lists: vec![Vec::new(); culled.lists.len()] };
+        let mut order: Vec<u32> = (0..proj.len() as u32).filter(|&i| proj[i as usize].valid).collect();
+        order.sort_by_key(|&i| (proj[i as usize].depth.to_bits(), i));
+        for &i in &order {
+            let r = proj[i as usize].tile_rect;
+            for ty in r[2]..r[3] {
+                for tx in r[0]..r[1] {
+                    full.lists[(ty * full.tiles_x + tx) as usize].push(i);
+                }
+            }
+        }
+        let (a, _) = cpu::raster::composite(&proj, &culled, cam.width, cam.height, &o);
+        let (b, _) = cpu::raster::composite(&proj, &full, cam.width, cam.height, &o);
+        let n_culled: usize = culled.lists.iter().map(|l| l.len()).sum();
+        let n_full: usize = full.lists.iter().map(|l| l.len()).sum();
+        eprintln!("seed {seed}: ellipse-tile test keeps {n_culled} of {n_full} tile pairs");
+        assert!(n_culled < n_full, "nothing was culled");
+        assert!(a.rgb == b.rgb && a.alpha == b.alpha && a.depth == b.depth, "culling changed the image");
+    }
 }

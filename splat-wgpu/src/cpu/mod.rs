@@ -19,7 +19,7 @@ pub fn project_all<T: Real>(g: &GaussiansOf<T>, cam: &CameraOf<T>, o: &RenderOpt
 
 pub fn render<T: Real>(g: &GaussiansOf<T>, cam: &CameraOf<T>, o: &RenderOptions) -> Result<RenderOutputOf<T>> {
     let proj = project_all(g, cam, o)?;
-    let bins = raster::bin(&proj, cam.width, cam.height);
+    let bins = raster::bin(&proj, cam.width, cam.height, o);
     Ok(raster::composite(&proj, &bins, cam.width, cam.height, o).0)
 }
 
@@ -32,7 +32,7 @@ pub fn render_backward<T: Real>(
 ) -> Result<(RenderOutputOf<T>, GradientsOf<T>)> {
     let proj = project_all(g, cam, o)?;
     grad_out.validate((cam.width * cam.height) as usize)?;
-    let bins = raster::bin(&proj, cam.width, cam.height);
+    let bins = raster::bin(&proj, cam.width, cam.height, o);
     let (out, st) = raster::composite(&proj, &bins, cam.width, cam.height, o);
     let mut gp = vec![ProjectedGrad::default(); g.len()];
     raster::composite_vjp(&proj, &bins, &st, cam.width, cam.height, o, grad_out, &mut gp);

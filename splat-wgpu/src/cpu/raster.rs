@@ -10,7 +10,40 @@ pub struct Bins {
     pub lists: Vec<Vec<u32>>,
 }
 
-pub fn bin<T: Real>(proj: &[Projected<T>], width: u32, height: u32) -> Bins {
+/// Whether any pixel centre of tile (tx, ty) can get alpha >= alpha_min from `p`: the minimum of sigma over
+/// the tile's box of pixel centres is compared with ln(opacity / alpha_min), with a margin of 1e-3 so
+/// that only tiles where every pixel is surely skipped are dropped (rounding can never make a dropped pair
+/// matter, so CPU and GPU images agree even if their lists differ by such pairs).
+pub fn tile_hit<T: Real>(p: &Projected<T>, tx: u32, ty: u32, alpha_min: f32) -> bool {
+    let t = T::from_f64(TILE as f64);
+    let half = T::from_f64(0.5);
+    let x0 = T::from_f64(tx as f64) * t + half;
+    let x1 = x0 + t - T::one();
+    let y0 = T::from_f64(ty as f64) * t + half;
+    let y1 = y0 + t - T::one();
+    let [mx, my] = p.xy;
+    if mx >= x0 && mx <= x1 && my >= y0 && my <= y1 {
+        return true;
+    }
+    let [a, b, c] = p.conic;
+    let thr = (p.opacity / T::from_f64(alpha_min as f64)).ln() + T::from_f64(1e-3);
+    let sig = |dx: T, dy: T| half * (a * dx * dx + c * dy * dy) + b * dx * dy;
+    // Edges at fixed x: delta x fixed, minimise over delta y in [my - y1, my - y0] (and symmetrically).
+    let mut best = T::from_f64(f64::INFINITY);
+    for px in [x0, x1] {
+        let dx = mx - px;
+        let dy = (-(b * dx) / c).max(my - y1).min(my - y0);
+        best = best.min(sig(dx, dy));
+    }
+    for py in [y0, y1] {
+        let dy = my - py;
+        let dx = (-(b * dy) / a).max(mx - x1).min(mx - x0);
+        best = best.min(sig(dx, dy));
+    }
+    !(best > thr)
+}
+
+pub fn bin<T: Real>(proj: &[Projected<T>], width: u32, height: u32, o: &RenderOptions) -> Bins {
     let tiles_x = width.div_ceil(TILE);
     let tiles_y = height.div_ceil(TILE);
     let mut order: Vec<u32> = (0..proj.len() as u32).filter(|&i| proj[i as usize].valid).collect();
@@ -20,7 +53,9 @@ pub fn bin<T: Real>(proj: &[Projected<T>], width: u32, height: u32) -> Bins {
         let r = proj[i as usize].tile_rect;
         for ty in r[2]..r[3] {
             for tx in r[0]..r[1] {
-                lists[(ty * tiles_x + tx) as usize].push(i);
+                if tile_hit(&proj[i as usize], tx, ty, o.alpha_min) {
+                    lists[(ty * tiles_x + tx) as usize].push(i);
+                }
             }
         }
     }

@@ -2,16 +2,12 @@
 //! `x + ls1 * Attn(LN1(x))`, then `x + ls2 * FFN(LN2(x))`.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
-use super::ops::{gelu_erf, linear, softmax_last, LayerNorm};
+use super::attention::scaled_dot_product_attention;
+use super::ops::{gelu_erf, linear, LayerNorm, Linear};
 use super::rope::RopeTables;
 use crate::config::FfnKind;
-
-/// Upper bound on the elements of one attention score block. Queries are processed in chunks so
-/// the full [tokens x tokens] matrix of a global block is never materialised: memory grows
-/// linearly with the number of views.
-const MAX_SCORE_ELEMS: usize = 32 * 1024 * 1024;
 
 #[derive(Debug, Clone)]
 pub struct BlockOptions {
@@ -96,29 +92,6 @@ impl Attention {
         let out = scaled_dot_product_attention(&q, &k, &v)?; // [b, h, n, hd]
         let out = out.transpose(1, 2)?.reshape((b, n, c))?;
         self.proj.forward(&out)
-    }
-}
-
-/// softmax(q kᵀ / √d) v over [batch, heads, tokens, head_dim], chunked over queries.
-pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
-    let (b, h, n, d) = q.dims4()?;
-    let nk = k.dim(2)?;
-    let scale = 1.0 / (d as f64).sqrt();
-    let kt = k.t()?.contiguous()?;
-    let chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).clamp(1, n);
-    let mut outs = Vec::with_capacity(n.div_ceil(chunk));
-    let mut start = 0;
-    while start < n {
-        let len = chunk.min(n - start);
-        let qc = q.narrow(2, start, len)?;
-        let scores = (qc.matmul(&kt)? * scale)?;
-        outs.push(softmax_last(&scores)?.matmul(v)?);
-        start += len;
-    }
-    if outs.len() == 1 {
-        Ok(outs.pop().unwrap())
-    } else {
-        Tensor::cat(&outs, 2)
     }
 }
 

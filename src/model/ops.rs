@@ -24,9 +24,29 @@ impl Module for LayerNorm {
     }
 }
 
-/// Linear layer [out, in] with bias, as PyTorch stores it.
-pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<candle_nn::Linear> {
-    candle_nn::linear(in_dim, out_dim, vb)
+/// Linear layer with PyTorch's [out, in] weight and a bias. Leading dimensions are folded into one
+/// matrix product (candle_nn::Linear runs one small product per leading index, which left the per-view
+/// blocks of the backbone well below the gemm's throughput).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let (lead, inner) = dims.split_at(dims.len() - 1);
+        let rows: usize = lead.iter().product();
+        let y = x.reshape((rows, inner[0]))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        let mut out_dims = lead.to_vec();
+        out_dims.push(self.weight.dim(0)?);
+        y.reshape(out_dims)
+    }
+}
+
+pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
+    Ok(Linear { weight: vb.get((out_dim, in_dim), "weight")?, bias: vb.get(out_dim, "bias")? })
 }
 
 /// Softmax over the last dimension.
@@ -108,6 +128,37 @@ mod tests {
         }
     }
 
+    #[test]
+    fn fast_convolutions_match_candle() {
+        let dev = Device::Cpu;
+        for (c_in, c_out, k, stride, pad, h, w) in
+            [(5, 7, 3, 1, 1, 11, 13), (4, 6, 1, 1, 0, 9, 8), (3, 8, 3, 2, 1, 10, 15), (3, 4, 14, 14, 0, 28, 42)]
+        {
+            let x = Tensor::randn(0f32, 1.0, (2, c_in, h, w), &dev).unwrap();
+            let conv = Conv2d {
+                weight: Tensor::randn(0f32, 1.0, (c_out, c_in, k, k), &dev).unwrap(),
+                bias: Some(Tensor::randn(0f32, 1.0, c_out, &dev).unwrap()),
+                kernel: k,
+                stride,
+                padding: pad,
+            };
+            let fast = conv.forward(&x).unwrap();
+            let reference = conv.forward_candle(&x).unwrap();
+            assert_eq!(fast.dims(), reference.dims());
+            let diff = (fast - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-4, "conv k{k} s{stride} p{pad}: max difference {diff}");
+        }
+        let up = PatchConvTranspose2d {
+            weight: Tensor::randn(0f32, 1.0, (6, 5, 4, 4), &dev).unwrap(),
+            bias: Tensor::randn(0f32, 1.0, 5, &dev).unwrap(),
+            kernel: 4,
+        };
+        let x = Tensor::randn(0f32, 1.0, (2, 6, 3, 5), &dev).unwrap();
+        let reference = x.conv_transpose2d(&up.weight, 0, 0, 4, 1).unwrap().broadcast_add(&up.bias.reshape((1, 5, 1, 1)).unwrap()).unwrap();
+        let diff = (up.forward(&x).unwrap() - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-4, "transposed conv: max difference {diff}");
+    }
+
     fn libm_erf(x: f64) -> f64 {
         candle_core::cpu::erf::erf_f64(x)
     }
@@ -178,14 +229,68 @@ impl Conv2d {
     }
 }
 
+impl Conv2d {
+    /// Stride-1 convolution as k*k accumulated products over shifted views of the zero-padded input:
+    /// no unfolded copy at all. Outputs are computed on the padded row width and the extra columns
+    /// dropped at the end.
+    fn forward_shifted(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let (k, p) = (self.kernel, self.padding);
+        let (hp, wp) = (h + 2 * p, w + 2 * p);
+        let (ho, wo) = (hp - k + 1, wp - k + 1);
+        let c_out = self.weight.dim(0)?;
+        let weight = self.weight.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let data = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let threads = rayon::current_num_threads();
+        let mut out = Vec::with_capacity(n * c_out * ho * wo);
+        // slack after the last plane: the shifted views of the final row read up to k-1 values past it
+        let mut padded = vec![0f32; c * hp * wp + k];
+        let mut wide = vec![0f32; c_out * ho * wp];
+        for img in data.chunks_exact(c * h * w) {
+            for ci in 0..c {
+                for y in 0..h {
+                    let dst = (ci * hp + y + p) * wp + p;
+                    padded[dst..dst + w].copy_from_slice(&img[(ci * h + y) * w..(ci * h + y + 1) * w]);
+                }
+            }
+            for ky in 0..k {
+                for kx in 0..k {
+                    let first = ky == 0 && kx == 0;
+                    // SAFETY: lhs is the [c_out, c] slice of tap (ky, kx) of the contiguous
+                    // [c_out, c, k, k] weight; rhs is [c, ho*wp] inside `padded` (plus slack);
+                    // dst is the [c_out, ho*wp] buffer `wide`.
+                    unsafe {
+                        gemm::gemm(
+                            c_out, ho * wp, c,
+                            wide.as_mut_ptr(), 1, (ho * wp) as isize, !first,
+                            weight.as_ptr().add(ky * k + kx), (k * k) as isize, (c * k * k) as isize,
+                            padded.as_ptr().add(ky * wp + kx), 1, (hp * wp) as isize,
+                            1.0, 1.0, false, false, false,
+                            gemm::Parallelism::Rayon(threads),
+                        );
+                    }
+                }
+            }
+            for row in wide.chunks_exact(wp) {
+                out.extend_from_slice(&row[..wo]);
+            }
+        }
+        let y = Tensor::from_vec(out, (n, c_out, ho, wo), x.device())?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // The im2col path records no gradient through the unfold; training keeps candle's op.
+        // The fast paths record no gradient; training keeps candle's differentiable op.
         let fast = x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !x.track_op() && !self.weight.track_op();
-        if fast {
-            self.forward_im2col(x)
-        } else {
-            self.forward_candle(x)
+        match (fast, self.stride) {
+            (true, 1) => self.forward_shifted(x),
+            (true, _) => self.forward_im2col(x),
+            (false, _) => self.forward_candle(x),
         }
     }
 }
@@ -208,10 +313,19 @@ fn im2col(img: &[f32], c: usize, h: usize, w: usize, k: usize, s: usize, p: usiz
                     }
                     let src_row = &plane[iy as usize * w..(iy as usize + 1) * w];
                     let d = &mut dst[r * wo..(r + 1) * wo];
-                    for (xo, v) in d.iter_mut().enumerate() {
-                        let ix = (xo * s + kx) as isize - p as isize;
-                        if ix >= 0 && ix < w as isize {
-                            *v = src_row[ix as usize];
+                    if s == 1 {
+                        // contiguous run: output columns whose input column lies inside the image
+                        let lo = p.saturating_sub(kx);
+                        let hi = (w + p).saturating_sub(kx).min(wo);
+                        if lo < hi {
+                            d[lo..hi].copy_from_slice(&src_row[lo + kx - p..hi + kx - p]);
+                        }
+                    } else {
+                        for (xo, v) in d.iter_mut().enumerate() {
+                            let ix = (xo * s + kx) as isize - p as isize;
+                            if ix >= 0 && ix < w as isize {
+                                *v = src_row[ix as usize];
+                            }
                         }
                     }
                 }
@@ -248,3 +362,4 @@ impl Module for PatchConvTranspose2d {
         y.reshape((n, c_out, h * k, w * k))?.broadcast_add(&self.bias.reshape((1, c_out, 1, 1))?)
     }
 }
+

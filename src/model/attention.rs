@@ -1,0 +1,144 @@
+//! Scaled dot-product attention, softmax(q kᵀ/√d) v over [batch, heads, tokens, head_dim].
+//!
+//! Queries are processed in chunks, so a global block over many views never holds its full score matrix:
+//! memory grows linearly with the number of views. On the CPU (f32, no gradient) each (batch, head) pair
+//! runs as single-threaded gemm calls with the softmax done in place, and pairs run in parallel: candle's
+//! batched matmul parallelises inside each small product instead, which left local attention (96 products
+//! of 257x64x257 for DA3-LARGE at 6 views) far below the gemm's throughput.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::ops::softmax_last;
+
+/// Upper bound on the elements of one score block (generic path, all pairs at once).
+const MAX_SCORE_ELEMS: usize = 32 * 1024 * 1024;
+/// Query rows per score block of the CPU path (one block of [rows, keys] per worker).
+const CPU_QUERY_CHUNK: usize = 256;
+
+pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let fast = q.device().is_cpu()
+        && q.dtype() == candle_core::DType::F32
+        && !(q.track_op() || k.track_op() || v.track_op());
+    if fast {
+        q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v.contiguous()?, &CpuAttention)
+    } else {
+        chunked_attention(q, k, v)
+    }
+}
+
+/// Differentiable reference formulation, chunked over queries.
+fn chunked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let (b, h, n, d) = q.dims4()?;
+    let nk = k.dim(2)?;
+    let scale = 1.0 / (d as f64).sqrt();
+    let kt = k.t()?.contiguous()?;
+    let chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).clamp(1, n);
+    let mut outs = Vec::with_capacity(n.div_ceil(chunk));
+    let mut start = 0;
+    while start < n {
+        let len = chunk.min(n - start);
+        let scores = (q.narrow(2, start, len)?.matmul(&kt)? * scale)?;
+        outs.push(softmax_last(&scores)?.matmul(v)?);
+        start += len;
+    }
+    if outs.len() == 1 {
+        Ok(outs.pop().unwrap())
+    } else {
+        Tensor::cat(&outs, 2)
+    }
+}
+
+struct CpuAttention;
+
+impl CustomOp3 for CpuAttention {
+    fn name(&self) -> &'static str {
+        "cpu-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        q: &CpuStorage,
+        lq: &Layout,
+        k: &CpuStorage,
+        lk: &Layout,
+        v: &CpuStorage,
+        lv: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        use rayon::prelude::*;
+        let slice = |s: &CpuStorage, l: &Layout| -> Result<Vec<f32>> {
+            let CpuStorage::F32(data) = s else { candle_core::bail!("cpu attention: f32 only") };
+            let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("cpu attention: contiguous inputs only") };
+            Ok(data[a..b].to_vec())
+        };
+        let (q, k, v) = (slice(q, lq)?, slice(k, lk)?, slice(v, lv)?);
+        let (b, h, n, d) = lq.shape().dims4()?;
+        let nk = lk.shape().dims()[2];
+        let scale = 1.0 / (d as f32).sqrt();
+        let mut out = vec![0f32; b * h * n * d];
+        out.par_chunks_mut(n * d).enumerate().for_each(|(pair, out_pair)| {
+            let qp = &q[pair * n * d..(pair + 1) * n * d];
+            let kp = &k[pair * nk * d..(pair + 1) * nk * d];
+            let vp = &v[pair * nk * d..(pair + 1) * nk * d];
+            let mut scores = vec![0f32; CPU_QUERY_CHUNK.min(n) * nk];
+            let mut start = 0;
+            while start < n {
+                let len = CPU_QUERY_CHUNK.min(n - start);
+                let s = &mut scores[..len * nk];
+                // SAFETY: every pointer covers the matrix its strides describe: q rows [start, start+len)
+                // of [n, d], kᵀ as a strided view of [nk, d], scores [len, nk], out rows of [n, d].
+                unsafe {
+                    gemm::gemm(
+                        len, nk, d,
+                        s.as_mut_ptr(), 1, nk as isize, false,
+                        qp[start * d..].as_ptr(), 1, d as isize,
+                        kp.as_ptr(), d as isize, 1,
+                        0.0, scale, false, false, false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                for row in s.chunks_exact_mut(nk) {
+                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+                    let mut sum = 0f32;
+                    for x in row.iter_mut() {
+                        *x = (*x - max).exp();
+                        sum += *x;
+                    }
+                    let inv = 1.0 / sum;
+                    row.iter_mut().for_each(|x| *x *= inv);
+                }
+                unsafe {
+                    gemm::gemm(
+                        len, d, nk,
+                        out_pair[start * d..].as_mut_ptr(), 1, d as isize, false,
+                        s.as_ptr(), 1, nk as isize,
+                        vp.as_ptr(), 1, d as isize,
+                        0.0, 1.0, false, false, false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                start += len;
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, h, n, d))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn cpu_attention_matches_the_generic_formulation() {
+        let dev = Device::Cpu;
+        for (b, h, n, nk) in [(2, 3, 300, 300), (1, 2, 5, 513), (3, 1, 257, 257)] {
+            let q = Tensor::randn(0f32, 1.0, (b, h, n, 64), &dev).unwrap();
+            let k = Tensor::randn(0f32, 1.0, (b, h, nk, 64), &dev).unwrap();
+            let v = Tensor::randn(0f32, 1.0, (b, h, nk, 64), &dev).unwrap();
+            let fast = scaled_dot_product_attention(&q, &k, &v).unwrap();
+            let slow = chunked_attention(&q, &k, &v).unwrap();
+            let diff = (fast - slow).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-5, "max difference {diff} for {b}x{h}x{n}x{nk}");
+        }
+    }
+}

@@ -18,3 +18,4 @@ pub mod prediction;
 pub mod progress;
 pub mod bench;
 pub mod pipeline;
+pub mod render;

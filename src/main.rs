@@ -19,8 +19,68 @@ struct Cli {
 enum Command {
     /// Predict depth, cameras and points for a set of views.
     Reconstruct(ReconstructArgs),
+    /// Render a Gaussian scene (.ply) for the cameras of a cameras.json and/or an orbit.
+    Render(RenderArgs),
     /// Time a real-sized network with random weights (per stage, with peak memory).
     Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    /// 3DGS .ply (INRIA layout; SH degree 0-3 or DC only, or red/green/blue colours).
+    scene: PathBuf,
+    /// cameras.json as `reconstruct --export cameras` writes it.
+    #[arg(long)]
+    cameras: Option<PathBuf>,
+    /// Output directory: <name>.png per camera.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Also write <name>_depth.png (16-bit; scale in depth_scale.json).
+    #[arg(long)]
+    depth: bool,
+    /// Background colour R,G,B in [0, 1].
+    #[arg(long, default_value = "0,0,0")]
+    background: String,
+    /// Render N frames circling the scene (starting at the first camera) and an animated orbit.gif.
+    #[arg(long)]
+    orbit: Option<usize>,
+    /// auto (GPU adapter, else CPU reference) | gpu | cpu
+    #[arg(long, default_value = "auto")]
+    renderer: String,
+}
+
+fn render(args: RenderArgs) -> Result<()> {
+    use nodrift3r::render::{camera_of, parse_background, run, Rasterizer, RenderJob};
+    let background = parse_background(&args.background)?;
+    let backend = args.renderer.parse()?;
+    if args.cameras.is_none() && args.orbit.is_none() {
+        anyhow::bail!("nothing to render: give --cameras CAMERAS.json and/or --orbit N");
+    }
+    anyhow::ensure!(args.orbit != Some(0), "--orbit needs at least one frame");
+    if args.output.exists() && !args.output.is_dir() {
+        anyhow::bail!("output {} exists and is not a directory", args.output.display());
+    }
+    let scene = splat_wgpu::ply::read_ply(&args.scene)?;
+    let cameras = match &args.cameras {
+        Some(p) => export::cameras::read_cameras(p)?.cameras.iter().map(|c| (c.name.clone(), camera_of(c))).collect(),
+        None => Vec::new(),
+    };
+    let rasterizer = Rasterizer::new(backend)?;
+    let options = splat_wgpu::RenderOptions { background, ..Default::default() };
+    let job = RenderJob { scene: &scene, cameras, orbit: args.orbit, depth: args.depth, options };
+    let t = std::time::Instant::now();
+    let done = run(&job, &rasterizer, &args.output)?;
+    eprintln!(
+        "rendered {} Gaussians into {} file(s) in {:.2}s with {}",
+        scene.len(),
+        done.files.len(),
+        t.elapsed().as_secs_f64(),
+        rasterizer.describe()
+    );
+    for f in done.files {
+        println!("{}", f.display());
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -141,6 +201,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Reconstruct(a) => reconstruct(a),
+        Command::Render(a) => render(a),
         Command::Bench(a) => bench(a),
     };
     if let Err(e) = result {

@@ -164,9 +164,19 @@ impl Engine {
         if let (Some(g), Some(pred_e), Some(ks)) = (&given, &extrinsics, &pre.intrinsics) {
             // The reference's API post-processing: user cameras win, the depth follows their scale.
             let input: Vec<Matrix3x4<f64>> = g.iter().map(|(e, _)| top3x4(e)).collect();
-            let aligned = align_to_input_extrinsics(pred_e, &input, true)?;
-            depth = (depth / aligned.depth_divisor)?;
-            extrinsics = Some(aligned.extrinsics);
+            let divisor = match align_to_input_extrinsics(pred_e, &input, true) {
+                Ok(aligned) => aligned.depth_divisor,
+                Err(e) => {
+                    // One or two views, or camera centres on a line: the Sim(3) is undetermined (the
+                    // reference raises here). The scale is still defined by the spread of the centres.
+                    let s = centre_spread(pred_e) / centre_spread(&input);
+                    let s = if s.is_finite() && s > 0.0 { s } else { 1.0 };
+                    eprintln!("warning: {e:#}; aligning the scale by the camera-centre spread instead (scale {s:.4})");
+                    s
+                }
+            };
+            depth = (depth / divisor)?;
+            extrinsics = Some(input);
             intrinsics = Some(ks.iter().map(from_rows3).collect());
         }
         let prediction = Prediction {
@@ -209,6 +219,19 @@ fn match_cameras(file: &CameraFile, names: &[String], images: &[image::RgbImage]
             Ok((w2c, k))
         })
         .collect()
+}
+
+/// RMS distance of the camera centres from their mean.
+fn centre_spread(w2c: &[Matrix3x4<f64>]) -> f64 {
+    let centres: Vec<nalgebra::Vector3<f64>> = w2c
+        .iter()
+        .map(|e| {
+            let r = e.fixed_view::<3, 3>(0, 0);
+            -(r.transpose() * e.fixed_view::<3, 1>(0, 3))
+        })
+        .collect();
+    let mean = centres.iter().sum::<nalgebra::Vector3<f64>>() / centres.len() as f64;
+    (centres.iter().map(|c| (c - mean).norm_squared()).sum::<f64>() / centres.len() as f64).sqrt()
 }
 
 fn top3x4(m: &Matrix4<f64>) -> Matrix3x4<f64> {

@@ -287,3 +287,40 @@ fn exports_the_model_cannot_make_fail_before_writing_anything() {
     let o = reconstruct(&[&example(0)], &repo("fixtures/da3/swiglu"), &out.join("gs"), &["--export", "gs_ply"]);
     assert_clean_failure(&o, &out.join("gs"), &["no Gaussian head"]);
 }
+
+#[test]
+fn known_cameras_condition_the_model_and_are_kept() {
+    let dir = temp_dir("conditioned");
+    let cams: Vec<serde_json::Value> = (0..3)
+        .map(|i| {
+            serde_json::json!({
+                "name": format!("view_{i}"), "width": 370, "height": 250,
+                "fx": 330.0, "fy": 332.0, "cx": 184.0, "cy": 126.0,
+                "w2c": [[1.0, 0.0, 0.0, -0.2 * i as f64], [0.0, 1.0, 0.0, 0.05 * (i * i) as f64], [0.0, 0.0, 1.0, 0.1 + 0.03 * i as f64], [0.0, 0.0, 0.0, 1.0]]
+            })
+        })
+        .collect();
+    let cam_file = dir.join("known.json");
+    std::fs::write(&cam_file, serde_json::to_vec(&serde_json::json!({ "cameras": cams })).unwrap()).unwrap();
+    let out = dir.join("out");
+    let o = reconstruct(&[&repo("fixtures/examples")], &tiny_model(), &out, &["--export", "cameras", "--cameras", cam_file.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cameras.json")).unwrap()).unwrap();
+    for (i, c) in got["cameras"].as_array().unwrap().iter().enumerate() {
+        // the given extrinsics are kept; the intrinsics follow the resize 370x250 -> 98x70 (rows scaled)
+        assert_eq!(c["w2c"], cams[i]["w2c"], "view {i}");
+        let fx = c["fx"].as_f64().unwrap();
+        assert!((fx - 330.0 * 98.0 / 370.0).abs() < 1e-3 * fx, "fx {fx}");
+    }
+    // two views: the Sim(3) is undetermined, the scale falls back to the centre spread (with a warning)
+    let o = reconstruct(&[&example(0), &example(1)], &tiny_model(), &dir.join("two"), &["--export", "cameras", "--cameras", cam_file.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("camera-centre spread"), "{}", stderr(&o));
+    // a camera for a different image size is refused with the camera's name
+    let mut wrong = cams.clone();
+    wrong[1]["width"] = serde_json::json!(640);
+    std::fs::write(&cam_file, serde_json::to_vec(&serde_json::json!({ "cameras": wrong })).unwrap()).unwrap();
+    let out2 = dir.join("out2");
+    let o = reconstruct(&[&repo("fixtures/examples")], &tiny_model(), &out2, &["--cameras", cam_file.to_str().unwrap()]);
+    assert_clean_failure(&o, &out2, &["view_1", "640x250"]);
+}

@@ -183,6 +183,7 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
     }
     let paths = nodrift3r::inputs::collect_images(&args.inputs)?;
     let engine = Engine::load(&args.model, device)?;
+    eprintln!("loaded model {} in {:.2}s", engine.origin, engine.load_time.as_secs_f64());
     let conditioning = match &args.cameras {
         Some(p) => Some(export::cameras::read_cameras(p)?),
         None => None,

@@ -6,7 +6,6 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-use super::write_atomically;
 use crate::prediction::Prediction;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -56,11 +55,6 @@ pub fn cameras_of(pred: &Prediction) -> Result<CameraFile> {
         })
         .collect();
     Ok(CameraFile { cameras })
-}
-
-pub fn write_cameras(file: &CameraFile, dest: &Path) -> Result<()> {
-    let text = serde_json::to_string_pretty(file)?;
-    write_atomically(dest, |tmp| Ok(std::fs::write(tmp, text.as_bytes())?))
 }
 
 /// Reads and validates a cameras file; errors name the file and the offending camera.

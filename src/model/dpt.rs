@@ -103,6 +103,8 @@ impl DiffLayerNorm {
 
 /// Bilinear resize with `align_corners=True` of an NCHW map to h×w: the single place that upsamples.
 pub fn upsample_bilinear_ac(x: &Tensor, h: usize, w: usize, mode: UpsampleMode) -> candle_core::Result<Tensor> {
+    // candle's own op has no backward: a tracked input always takes the differentiable form
+    let mode = if x.track_op() { UpsampleMode::Matmul } else { mode };
     match mode {
         // candle's identity shortcut copies the raw buffer, so hand it a contiguous tensor.
         UpsampleMode::Native => x.contiguous()?.upsample_bilinear2d(h, w, true),

@@ -20,7 +20,12 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.contiguous()?;
-        candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps)
+        // candle's fused kernel records no gradient (and has no f64); those cases take the composed form
+        if x.track_op() || self.weight.track_op() || self.bias.track_op() || x.dtype() == candle_core::DType::F64 {
+            candle_nn::ops::layer_norm_slow(&x, &self.weight, &self.bias, self.eps)
+        } else {
+            candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps)
+        }
     }
 }
 
@@ -49,9 +54,14 @@ pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
     Ok(Linear { weight: vb.get((out_dim, in_dim), "weight")?, bias: vb.get(out_dim, "bias")? })
 }
 
-/// Softmax over the last dimension.
+/// Softmax over the last dimension (the fused kernel records no gradient, so tracked tensors take the
+/// composed one).
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::softmax_last_dim(x)
+    if x.track_op() {
+        candle_nn::ops::softmax(x, candle_core::D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(x)
+    }
 }
 
 
@@ -157,6 +167,41 @@ mod tests {
         let reference = x.conv_transpose2d(&up.weight, 0, 0, 4, 1).unwrap().broadcast_add(&up.bias.reshape((1, 5, 1, 1)).unwrap()).unwrap();
         let diff = (up.forward(&x).unwrap() - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff < 1e-4, "transposed conv: max difference {diff}");
+    }
+
+    /// Central differences of sum(f(x) * probe) w.r.t. x, against candle's backward.
+    fn check_gradient(name: &str, x0: &Tensor, f: impl Fn(&Tensor) -> Tensor) {
+        let probe = Tensor::randn(0f64, 1.0, x0.dims(), &Device::Cpu).unwrap();
+        let v = Var::from_tensor(x0).unwrap();
+        let loss = |t: &Tensor| (f(t) * &probe).unwrap().sum_all().unwrap();
+        let g = loss(v.as_tensor()).backward().unwrap().get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let flat = x0.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for i in [0, flat.len() / 3, flat.len() - 1] {
+            let mut plus = flat.clone();
+            let mut minus = flat.clone();
+            plus[i] += 1e-5;
+            minus[i] -= 1e-5;
+            let at = |d: Vec<f64>| loss(&Tensor::from_vec(d, x0.dims(), &Device::Cpu).unwrap()).to_scalar::<f64>().unwrap();
+            let fd = (at(plus) - at(minus)) / 2e-5;
+            assert!((g[i] - fd).abs() <= 1e-5 * (1.0 + fd.abs()), "{name}: d/dx[{i}] {} vs {fd}", g[i]);
+        }
+    }
+
+    #[test]
+    fn tracked_tensors_get_gradients_through_norm_softmax_and_attention() {
+        let dev = Device::Cpu;
+        let ln = LayerNorm {
+            weight: Tensor::randn(1f64, 0.1, 16, &dev).unwrap(),
+            bias: Tensor::randn(0f64, 0.1, 16, &dev).unwrap(),
+            eps: 1e-5,
+        };
+        check_gradient("layer norm", &Tensor::randn(0f64, 1.0, (3, 16), &dev).unwrap(), |x| ln.forward(x).unwrap());
+        check_gradient("softmax", &Tensor::randn(0f64, 1.0, (4, 9), &dev).unwrap(), |x| softmax_last(x).unwrap());
+        let k = Tensor::randn(0f64, 1.0, (1, 2, 7, 8), &dev).unwrap();
+        let v = Tensor::randn(0f64, 1.0, (1, 2, 7, 8), &dev).unwrap();
+        check_gradient("attention", &Tensor::randn(0f64, 1.0, (1, 2, 5, 8), &dev).unwrap(), |q| {
+            crate::model::attention::scaled_dot_product_attention(q, &k, &v).unwrap()
+        });
     }
 
     fn libm_erf(x: f64) -> f64 {

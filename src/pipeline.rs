@@ -112,7 +112,7 @@ impl Engine {
         let images = paths.iter().map(|p| preprocess::load_rgb8(p)).collect::<Result<Vec<_>>>()?;
         let names = crate::inputs::view_names(paths);
         let mut run = self.reconstruct(&images, &names, cameras, opts)?;
-        run.timings.stages.insert(0, ("read", t.elapsed() - run.timings.stages.iter().map(|s| s.1).sum::<Duration>()));
+        run.timings.stages.insert(0, ("read", t.elapsed().saturating_sub(run.timings.stages.iter().map(|s| s.1).sum::<Duration>())));
         Ok(run)
     }
 

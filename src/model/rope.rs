@@ -63,6 +63,15 @@ impl RopeTables {
 
     /// x: [batch, heads, tokens, head_dim].
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        // One fused parallel pass on the CPU (the composed form below is ten serial elementwise passes,
+        // ~8 % of a DA3-LARGE backbone); the composed form keeps gradients for tracked tensors.
+        if x.device().is_cpu() && x.dtype() == DType::F32 && !x.track_op() {
+            return x.contiguous()?.apply_op3_no_bwd(&self.cos, &self.sin, &FusedRope);
+        }
+        self.apply_composed(x)
+    }
+
+    fn apply_composed(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.dim(D::Minus1)?;
         let q = d / 4;
         // rotate-half inside each of the two halves: [a1 a2 | b1 b2] -> [-a2 a1 | -b2 b1]
@@ -72,5 +81,67 @@ impl RopeTables {
         let b2 = x.narrow(D::Minus1, 3 * q, q)?;
         let rotated = Tensor::cat(&[&a2.neg()?, &a1, &b2.neg()?, &b1], D::Minus1)?;
         x.broadcast_mul(&self.cos)? + rotated.broadcast_mul(&self.sin)?
+    }
+}
+
+struct FusedRope;
+
+impl candle_core::CustomOp3 for FusedRope {
+    fn name(&self) -> &'static str {
+        "fused-rope-2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &candle_core::CpuStorage,
+        lx: &candle_core::Layout,
+        cos: &candle_core::CpuStorage,
+        lc: &candle_core::Layout,
+        sin: &candle_core::CpuStorage,
+        ls: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage;
+        use rayon::prelude::*;
+        let f32s = |s: &'_ CpuStorage, l: &candle_core::Layout| -> Result<Vec<f32>> {
+            let CpuStorage::F32(v) = s else { candle_core::bail!("fused rope: f32 only") };
+            let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("fused rope: contiguous inputs only") };
+            Ok(v[a..b].to_vec())
+        };
+        let (x, cos, sin) = (f32s(x, lx)?, f32s(cos, lc)?, f32s(sin, ls)?);
+        let dims = lx.shape().dims();
+        let d = dims[dims.len() - 1];
+        let tokens = dims[dims.len() - 2];
+        if cos.len() != tokens * d || sin.len() != tokens * d {
+            candle_core::bail!("fused rope: tables for {} values, input has {tokens} tokens of {d}", cos.len());
+        }
+        let q = d / 4;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(tokens * d).zip(x.par_chunks(tokens * d)).for_each(|(o, xs)| {
+            for t in 0..tokens {
+                let (row, c, s) = (&xs[t * d..(t + 1) * d], &cos[t * d..(t + 1) * d], &sin[t * d..(t + 1) * d]);
+                let o = &mut o[t * d..(t + 1) * d];
+                for i in 0..d {
+                    // rotate-half within each half: partner of i is i+q (negated) in the first quarter of a half
+                    let rotated = if (i / q) % 2 == 0 { -row[i + q] } else { row[i - q] };
+                    o[i] = row[i] * c[i] + rotated * s[i];
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), lx.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn fused_rope_matches_the_composed_form() {
+        let dev = Device::Cpu;
+        let r = RopeTables::local(3, 4, 64, &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 13, 64), &dev).unwrap();
+        let diff = (r.apply(&x).unwrap() - r.apply_composed(&x).unwrap()).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
     }
 }

@@ -284,7 +284,9 @@ impl Conv2d {
         let (hp, wp) = (h + 2 * p, w + 2 * p);
         let (ho, wo) = (hp - k + 1, wp - k + 1);
         let c_out = self.weight.dim(0)?;
+        use rayon::prelude::*;
         let weight = self.weight.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let bias = self.bias.as_ref().map(|b| b.to_vec1::<f32>()).transpose()?;
         let data = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let threads = rayon::current_num_threads();
         let mut out = Vec::with_capacity(n * c_out * ho * wo);
@@ -316,15 +318,17 @@ impl Conv2d {
                     }
                 }
             }
-            for row in wide.chunks_exact(wp) {
-                out.extend_from_slice(&row[..wo]);
-            }
+            // drop the padding columns, adding the bias on the way (one pass instead of a broadcast add)
+            let start = out.len();
+            out.resize(start + c_out * ho * wo, 0.0);
+            out[start..].par_chunks_mut(ho * wo).zip(wide.par_chunks(ho * wp)).enumerate().for_each(|(co, (dst, src))| {
+                let b = bias.as_ref().map_or(0.0, |b| b[co]);
+                for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks_exact(wp)) {
+                    d.iter_mut().zip(&s[..wo]).for_each(|(d, s)| *d = s + b);
+                }
+            });
         }
-        let y = Tensor::from_vec(out, (n, c_out, ho, wo), x.device())?;
-        match &self.bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
-            None => Ok(y),
-        }
+        Tensor::from_vec(out, (n, c_out, ho, wo), x.device())
     }
 }
 

@@ -444,6 +444,24 @@ impl OutputConv2 {
 }
 
 /// Runs `f` on chunks of `chunk` views along dim 0 of every input and concatenates each output field.
+/// The single-chain part of DPT and GSDPT: stages, main fusion chain, `output_conv1`, then the bilinear
+/// upsample to the image size.
+fn full_resolution_neck(
+    stages: &StageStack,
+    main: &FusionChain,
+    output_conv1: &Conv2d,
+    chunk: &[Tensor],
+    g: &ImageGeom,
+    up: UpsampleMode,
+    trace: &mut Option<Trace>,
+) -> anyhow::Result<Tensor> {
+    let rn = stages.forward(chunk, g, trace)?;
+    let pyr = main.forward(&rn, up)?;
+    record_pyramid(trace, &pyr, "");
+    let m = output_conv1.forward(&pyr[3])?;
+    Ok(upsample_bilinear_ac(&m, g.h, g.w, up)?)
+}
+
 fn chunked<F>(n: usize, chunk: usize, mut f: F) -> anyhow::Result<(Vec<Tensor>, Option<Trace>)>
 where
     F: FnMut(usize, usize) -> anyhow::Result<(Vec<Tensor>, Option<Trace>)>,
@@ -711,11 +729,7 @@ impl Dpt {
         let (o, trace) = chunked(n, self.cfg.chunk_size, |s0, len| {
             let mut trace = traced.then(Trace::new);
             let chunk = narrow_all(feats, s0, len)?;
-            let rn = self.stages.forward(&chunk, &g, &mut trace)?;
-            let pyr = self.main.forward(&rn, self.cfg.upsample)?;
-            record_pyramid(&mut trace, &pyr, "");
-            let m = self.output_conv1.forward(&pyr[3])?;
-            let m = upsample_bilinear_ac(&m, g.h, g.w, self.cfg.upsample)?;
+            let m = full_resolution_neck(&self.stages, &self.main, &self.output_conv1, &chunk, &g, self.cfg.upsample, &mut trace)?;
             let depth = channel(&self.output_conv2.forward(&m)?, 0)?.exp()?;
             let sky = channel(&self.sky_output_conv2.forward(&m)?, 0)?.relu()?;
             Ok((vec![depth, sky], trace))
@@ -813,11 +827,7 @@ impl GsDpt {
         let (o, trace) = chunked(n, self.cfg.chunk_size, |s0, len| {
             let mut trace = traced.then(Trace::new);
             let chunk = narrow_all(feats, s0, len)?;
-            let rn = self.stages.forward(&chunk, &g, &mut trace)?;
-            let pyr = self.main.forward(&rn, self.cfg.upsample)?;
-            record_pyramid(&mut trace, &pyr, "");
-            let m = self.output_conv1.forward(&pyr[3])?;
-            let m = upsample_bilinear_ac(&m, g.h, g.w, self.cfg.upsample)?;
+            let m = full_resolution_neck(&self.stages, &self.main, &self.output_conv1, &chunk, &g, self.cfg.upsample, &mut trace)?;
             let m = (m + self.merge_images(&images.narrow(0, s0, len)?)?)?;
             let m = add_pos_embed(&m, g.h, g.w)?;
             let logits = self.output_conv2.forward(&m)?.permute((0, 2, 3, 1))?;

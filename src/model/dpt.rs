@@ -794,19 +794,6 @@ impl GsDpt {
         Ok(self.forward_impl(feats, images, ph, pw, h, w, false)?.0)
     }
 
-    pub fn forward_traced(
-        &self,
-        feats: &[Tensor],
-        images: &Tensor,
-        ph: usize,
-        pw: usize,
-        h: usize,
-        w: usize,
-    ) -> anyhow::Result<(GsDptOutput, Trace)> {
-        let (out, trace) = self.forward_impl(feats, images, ph, pw, h, w, true)?;
-        Ok((out, trace.unwrap_or_default()))
-    }
-
     #[allow(clippy::too_many_arguments)]
     fn forward_impl(
         &self,

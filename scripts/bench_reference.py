@@ -1,9 +1,10 @@
 """Time the reference DA3 package on the shapes `nodrift3r bench` uses (random weights, fp32, CPU).
 
-    /work/venv-da3/bin/python scripts/bench_reference.py --preset da3-large --views 6,12,24 --res 224 --threads 2
+    python scripts/bench_reference.py --preset da3-large --views 6,12,24 --res 224 --threads 2
 
 Prints one line per view count: total, backbone, head (DualDPT) and camera decoder times (best of --repeats),
 and the process's peak RSS. Run it next to `nodrift3r bench` on the same machine with the same threads.
+`python` is the reference venv outside the repo (depth-anything-3 0.1.1, torch CPU).
 """
 
 import argparse

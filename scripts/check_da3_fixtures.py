@@ -6,7 +6,7 @@ token assembly, patch embedding, block 0 (attention + MLP / SwiGLU), the cat-tok
 reordering, the selector choice, the camera decoder and pose decoding, world points, the Gaussian means /
 opacities, and the nested metric combination. Prints the max abs error of each and fails above tolerance.
 
-    /work/venv-da3/bin/python scripts/check_da3_fixtures.py
+    python scripts/check_da3_fixtures.py   # python: the reference venv outside the repo
 """
 
 from __future__ import annotations

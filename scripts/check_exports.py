@@ -1,6 +1,6 @@
 """Read a `nodrift3r reconstruct` output folder back with third-party tools (numpy, plyfile) and check it.
 
-    /work/venv-da3/bin/python scripts/check_exports.py out/example
+    python scripts/check_exports.py out/example   # python: the reference venv outside the repo
 
 Checks: results.npz loads with numpy and has the documented keys, dtypes and shapes; cameras.json has one
 camera per view whose w2c matches the npz extrinsics; points.ply and gaussians.ply (when present) load with

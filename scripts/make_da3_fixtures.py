@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Make the Depth Anything 3 parity fixtures (fixtures/da3/) from the reference package.
 
-Run with the reference venv (depth-anything-3 0.1.1, torch CPU, e3nn, evo, scikit-image 0.26.0):
+Run with the reference venv outside the repo (depth-anything-3 0.1.1, torch CPU, e3nn, evo, scikit-image 0.26.0):
 
-    /work/venv-da3/bin/python scripts/make_da3_fixtures.py            # writes fixtures/da3/
+    python scripts/make_da3_fixtures.py            # writes fixtures/da3/
 
 Tiny models of every structural variant are built through the package's own preset/registry system
 (da3_tiny_presets.py), given seeded random weights, run in pure fp32 by calling the network's forward

@@ -4,7 +4,7 @@
 Runs the reference package's own functions (depth_anything_3, e3nn, evo, numpy) on seeded
 random inputs and writes fixtures/geometry/*.safetensors (float64 unless noted).
 
-Usage: /work/venv-da3/bin/python scripts/make_geometry_fixtures.py [out_dir]
+Usage: python scripts/make_geometry_fixtures.py [out_dir]   (python: the reference venv outside the repo)
 """
 import math
 import os

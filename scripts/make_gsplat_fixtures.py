@@ -5,7 +5,8 @@ Uses gsplat/cuda/_torch_impl.py: _quat_scale_to_covar_preci, _fully_fused_projec
 fixed 3.33-sigma radii: the torch reference has no opacity-aware extent) and _spherical_harmonics
 (colours + 0.5 as gsplat.rendering does before its clamp at 0).
 
-Run: /work/venv-da3/bin/python scripts/make_gsplat_fixtures.py   (needs `pip install gsplat==1.5.3`)
+Run: python scripts/make_gsplat_fixtures.py   (python: the reference venv outside the repo, with
+`pip install gsplat==1.5.3`)
 """
 import json
 import os

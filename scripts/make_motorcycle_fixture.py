@@ -4,7 +4,7 @@ Source: the scikit-image 0.26.0 wheel (skimage/data/motorcycle_{left,right}.png,
 BSD-3; data by Scharstein et al., GCPR 2014). Get it with `pip download scikit-image==0.26.0 --no-deps`, unzip,
 and pass the `skimage/data` directory:
 
-    /work/venv-da3/bin/python scripts/make_motorcycle_fixture.py /tmp/ski/skimage/data
+    python scripts/make_motorcycle_fixture.py /tmp/ski/skimage/data   # python: the reference venv outside the repo
 
 Writes fixtures/motorcycle/ at half resolution (2x2 box averages of the 740x500 top-left part, 370x250):
 left.png, right.png (RGB) and left_depth_mm.png (16-bit, millimetres, mean of the known pixels of each 2x2

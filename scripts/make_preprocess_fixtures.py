@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Reference fixtures for src/preprocess (tests/preprocess.rs).
 
-Run with the reference environment (depth-anything-3 0.1.1, opencv-python 4.11.0.86, Pillow 13, torch,
-scikit-image 0.26.0):  /work/venv-da3/bin/python scripts/make_preprocess_fixtures.py
+Run with the reference venv outside the repo (depth-anything-3 0.1.1, opencv-python 4.11.0.86, Pillow 13, torch,
+scikit-image 0.26.0):  python scripts/make_preprocess_fixtures.py
 
 Writes fixtures/preprocess/:
   inputs/     real photo crops from scikit-image's data folder and generated odd formats (16-bit, gray, RGBA, ...)

@@ -1,5 +1,7 @@
 //! `nodrift3r render`: a reconstruction's Gaussians and cameras back to images, orbits, depth, and
-//! clear errors on bad input. Runs on whatever adapter exists (lavapipe in CI) or the CPU reference.
+//! clear errors on bad input. Most tests use the CPU reference; the GPU-vs-CPU comparison asks for
+//! `--renderer gpu` and so fails (rather than comparing the CPU with itself) when no adapter exists
+//! (lavapipe: `apt-get install mesa-vulkan-drivers libvulkan1`).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -75,10 +77,13 @@ fn gpu_and_cpu_renderers_agree() {
     let recon = reconstruction("agree");
     let cams = recon.join("cameras.json");
     let mut images = Vec::new();
-    for renderer in ["auto", "cpu"] {
+    // `gpu`, not `auto`: auto falls back to the CPU reference without an adapter, and the test would then
+    // compare the CPU with itself. Without an adapter this must fail.
+    for renderer in ["gpu", "cpu"] {
         let out = recon.parent().unwrap().join(renderer);
         let o = render(&["--cameras", cams.to_str().unwrap(), "--renderer", renderer], &recon.join("gaussians.ply"), &out);
-        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(o.status.success(), "--renderer {renderer} failed (no GPU adapter?): {}", stderr(&o));
+        assert!(!stderr(&o).contains("CPU reference instead"), "--renderer {renderer} fell back to the CPU: {}", stderr(&o));
         images.push(image::open(out.join("view_0.png")).unwrap().to_rgb8());
     }
     let max_diff = images[0].as_raw().iter().zip(images[1].as_raw()).map(|(a, b)| a.abs_diff(*b)).max().unwrap();

@@ -13,7 +13,7 @@ the package itself; the random trunk is then overwritten with the converted torc
 nothing is downloaded. It runs in float64 (`model.double()`), on crops of the Middlebury Motorcycle
 pair in fixtures/motorcycle (values in [0,1], `normalize=True`). For every batch and net it records
 the distances [N] and d(sum of the distances)/d(img0) (each distance depends on its own pair only, so
-this is the per-pair gradient). Images are stored as u8 (exact), gradients as f32, distances as f64.
+this is the per-pair gradient). Images are stored as u8 (exact), gradients and distances as f64.
 """
 import argparse
 import json
@@ -118,7 +118,7 @@ def main():
             d, g = run(m64, i0, i1, torch.float64)
             d32, g32 = run(m32, i0, i1, torch.float32)
             tensors[f"{net}.{name}.dist"] = d.astype(np.float64)
-            tensors[f"{net}.{name}.grad"] = g.astype(np.float32)
+            tensors[f"{net}.{name}.grad"] = g.astype(np.float64)
             tensors[f"{net}.{name}.dist_f32"] = d32.astype(np.float64)
             gerr = np.abs(g32 - g).max() / np.abs(g).max()
             print(f"{net} {name}: dist {d.tolist()}  (torch f32: rel {np.abs(d32 - d).max() / np.abs(d).max():.2e}, "

@@ -36,9 +36,10 @@ pub const WEIGHTS_ENV: &str = "NODRIFT3R_LPIPS_DIR";
 /// The script that fetches and converts the weights.
 pub const FETCH_SCRIPT: &str = "scripts/fetch_lpips_weights.sh";
 
-/// `ScalingLayer` of lpips v0.1 (applied after mapping [0,1] to [-1,1]).
-pub const SHIFT: [f64; 3] = [-0.030, -0.088, -0.188];
-pub const SCALE: [f64; 3] = [0.458, 0.448, 0.450];
+/// `ScalingLayer` of lpips v0.1 (applied after mapping [0,1] to [-1,1]). f32 like the package's buffers, which
+/// keep their f32-rounded values when the module is cast to f64.
+pub const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];
+pub const SCALE: [f32; 3] = [0.458, 0.448, 0.450];
 /// `lpips.normalize_tensor`'s eps.
 pub const NORM_EPS: f64 = 1e-10;
 
@@ -567,7 +568,16 @@ impl Geom {
                             continue;
                         }
                         let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                        for (xo, v) in dst[r * wo..(r + 1) * wo].iter_mut().enumerate() {
+                        let d = &mut dst[r * wo..(r + 1) * wo];
+                        if s == 1 {
+                            // one contiguous run: the output columns whose input column lies inside the image
+                            let (lo, hi) = (p.saturating_sub(kx), (w + p).saturating_sub(kx).min(wo));
+                            if lo < hi {
+                                d[lo..hi].copy_from_slice(&src[lo + kx - p..hi + kx - p]);
+                            }
+                            continue;
+                        }
+                        for (xo, v) in d.iter_mut().enumerate() {
                             let ix = (xo * s + kx) as isize - p as isize;
                             if ix >= 0 && ix < w as isize {
                                 *v = src[ix as usize];
@@ -593,7 +603,17 @@ impl Geom {
                             continue;
                         }
                         let dst = &mut plane[iy as usize * w..(iy as usize + 1) * w];
-                        for (xo, &v) in src[r * wo..(r + 1) * wo].iter().enumerate() {
+                        let sr = &src[r * wo..(r + 1) * wo];
+                        if s == 1 {
+                            let (lo, hi) = (p.saturating_sub(kx), (w + p).saturating_sub(kx).min(wo));
+                            if lo < hi {
+                                for (d, &v) in dst[lo + kx - p..hi + kx - p].iter_mut().zip(&sr[lo..hi]) {
+                                    *d += v;
+                                }
+                            }
+                            continue;
+                        }
+                        for (xo, &v) in sr.iter().enumerate() {
                             let ix = (xo * s + kx) as isize - p as isize;
                             if ix >= 0 && ix < w as isize {
                                 dst[ix as usize] += v;
@@ -882,6 +902,7 @@ mod tests {
         for (k, s) in [(2, 2), (3, 2)] {
             let x = randn(&mut rng, &[2, 2, 9, 10], 1.0);
             let err = fd_check(&x, &|t| max_pool2d(t, k, s).unwrap(), 1e-6, None, 3);
+            eprintln!("max-pool k{k} s{s}: FD error {err:.2e}");
             assert!(err < 1e-8, "k{k} s{s}: FD error {err:e}");
         }
     }
@@ -916,6 +937,7 @@ mod tests {
             });
             assert!(ties);
             let err = fd_check(&xb, &|t| (max_pool2d(t, k, s).unwrap() * &r).unwrap(), 1e-7, None, 5);
+            eprintln!("max-pool k{k} s{s} with ties: FD error {err:.2e} at the tie-broken input");
             assert!(err < 1e-7, "k{k} s{s}: FD error {err:e} at the tie-broken input");
         }
     }
@@ -964,6 +986,7 @@ mod tests {
             let wt = randn(&mut rng, &[co, c, k, k], 0.5);
             let b = randn(&mut rng, &[co], 0.2);
             let e = fd_check(&x, &|t| conv2d_bias_relu(t, &wt, &b, s, p).unwrap(), 1e-6, None, 9);
+            eprintln!("conv k{k} s{s} p{p} {h}x{w}: dx FD error {e:.2e}");
             assert!(e < 1e-7, "dx k{k} s{s}: {e:e}");
             let e = fd_check(&wt, &|t| conv2d_bias_relu(&x, t, &b, s, p).unwrap(), 1e-6, None, 10);
             assert!(e < 1e-7, "dw k{k} s{s}: {e:e}");
@@ -977,6 +1000,7 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(12);
         let x = randn(&mut rng, &[2, 5, 3, 4], 1.0);
         let e = fd_check(&x, &|t| normalize_channels(t).unwrap(), 1e-6, None, 13);
+        eprintln!("normalize: FD error {e:.2e}");
         assert!(e < 1e-8, "normalize FD {e:e}");
         // forward as lpips.normalize_tensor
         let n = x.sqr().unwrap().sum_keepdim(1).unwrap().sqrt().unwrap();
@@ -1022,11 +1046,13 @@ mod tests {
             let (a, b) = (rand_img(&mut rng), rand_img(&mut rng));
             let d = vec_of(&model.forward(&a, &b).unwrap());
             assert!(d.iter().all(|v| v.is_finite() && *v > 0.0), "{net:?}: {d:?}");
-            let idx: Vec<usize> = (0..40).map(|_| rng.random_range(0..2 * 3 * h * w)).collect();
+            // 16 random coordinates of the first image, 8 of the second (each FD probe is two full evaluations)
+            let idx: Vec<usize> = (0..16).map(|_| rng.random_range(0..2 * 3 * h * w)).collect();
             let e = fd_check(&a, &|t| model.forward(t, &b).unwrap(), 1e-6, Some(&idx), 22);
+            eprintln!("{net:?}: LPIPS d/d(img0) FD error {e:.2e}");
             assert!(e < 1e-6, "{net:?}: LPIPS input-gradient FD error {e:e}");
-            // symmetric in its arguments
-            let e = fd_check(&b, &|t| model.forward(&a, t).unwrap(), 1e-6, Some(&idx), 23);
+            let e = fd_check(&b, &|t| model.forward(&a, t).unwrap(), 1e-6, Some(&idx[..8]), 23);
+            eprintln!("{net:?}: LPIPS d/d(img1) FD error {e:.2e}");
             assert!(e < 1e-6, "{net:?}: LPIPS second-input gradient FD error {e:e}");
         }
     }

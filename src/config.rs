@@ -84,6 +84,17 @@ pub struct GsAdapterConfig {
     pub scale_max: f64,
 }
 
+/// Raymap-Guided Coupling (paper §3.1): the Gaussian head's channels read as RGC attributes, centres lifted from
+/// the ray map and depth. Present in the config.json of RGC checkpoints (`"rgc": {...}`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgcConfig {
+    pub sh_degree: usize,
+    /// add the pixel's own colour to the SH DC band (fresh heads: they render the inputs from the start)
+    pub colour_residual: bool,
+    /// leading raw channels the RGC ignores (2 for DA3-GIANT's head: its xy offsets)
+    pub skip_channels: usize,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct NetConfig {
     pub backbone: BackboneConfig,
@@ -94,6 +105,7 @@ pub struct NetConfig {
     pub cam_enc: Option<usize>,
     pub gs_head: Option<HeadConfig>,
     pub gs_adapter: Option<GsAdapterConfig>,
+    pub rgc: Option<RgcConfig>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -145,6 +157,7 @@ fn any_view_preset(vit: &str, out_layers: [usize; 4], start: usize, head: (usize
         cam_enc: Some(embed_dim),
         gs_head: None,
         gs_adapter: None,
+        rgc: None,
         backbone,
     }
 }
@@ -175,6 +188,7 @@ fn metric_preset() -> NetConfig {
         cam_enc: None,
         gs_head: None,
         gs_adapter: None,
+        rgc: None,
     }
 }
 
@@ -229,13 +243,27 @@ impl ModelConfig {
 
     pub fn from_json(json: &Value) -> Result<Self> {
         if let Some(cfg) = json.get("config").filter(|c| c.is_object()) {
-            return parse_model(cfg);
+            return match parse_model(cfg)? {
+                ModelConfig::Single(mut net) => {
+                    apply_rgc(json, &mut net)?;
+                    Ok(ModelConfig::Single(net))
+                }
+                _ if json.get("rgc").is_some() => bail!("`rgc` is not supported on nested models"),
+                nested => Ok(nested),
+            };
         }
         let name = json
             .get("model_name")
             .and_then(Value::as_str)
             .ok_or_else(|| anyhow!("neither `config` nor `model_name` is given"))?;
-        preset(name)
+        match preset(name)? {
+            ModelConfig::Single(mut net) => {
+                apply_rgc(json, &mut net)?;
+                Ok(ModelConfig::Single(net))
+            }
+            _ if json.get("rgc").is_some() => bail!("`rgc` is not supported on nested models ({name})"),
+            nested => Ok(nested),
+        }
     }
 
     /// The any-view net (the main one for nested models).
@@ -413,5 +441,35 @@ fn parse_net(cfg: &Value) -> Result<NetConfig> {
         (Some(v), Some(_)) => Some(parse_head(v, HeadKind::GsDpt).context("in `gs_head`")?),
         _ => None,
     };
-    Ok(NetConfig { backbone, head, cam_dec, cam_enc, gs_head, gs_adapter })
+    let mut net = NetConfig { backbone, head, cam_dec, cam_enc, gs_head, gs_adapter, rgc: None };
+    apply_rgc(cfg, &mut net)?;
+    Ok(net)
+}
+
+/// An RGC checkpoint's config.json adds `"rgc": {"sh_degree", "colour_residual", "skip_channels"}` and, when the
+/// base model has no Gaussian head, `"gs_head": {"dim_in", "output_dim", "features", "out_channels"}` (at the top
+/// level next to `model_name`, or inside `config`).
+fn apply_rgc(json: &Value, net: &mut NetConfig) -> Result<()> {
+    let Some(v) = json.get("rgc").filter(|v| !v.is_null()) else { return Ok(()) };
+    let rgc = RgcConfig {
+        sh_degree: get_usize(v, "sh_degree").context("in `rgc`")?.unwrap_or(0),
+        colour_residual: v.get("colour_residual").and_then(Value::as_bool).unwrap_or(true),
+        skip_channels: get_usize(v, "skip_channels").context("in `rgc`")?.unwrap_or(0),
+    };
+    if let Some(h) = json.get("gs_head").filter(|v| !v.is_null()) {
+        net.gs_head = Some(parse_head(h, HeadKind::GsDpt).context("in `gs_head`")?);
+    }
+    let Some(h) = &net.gs_head else { bail!("`rgc` needs a `gs_head`") };
+    if rgc.sh_degree > 3 {
+        bail!("rgc.sh_degree {} is not supported (0..=3)", rgc.sh_degree);
+    }
+    let need = rgc.skip_channels + 3 + 4 + 3 * (rgc.sh_degree + 1).pow(2) + 1;
+    if h.output_dim < need {
+        bail!("gs_head.output_dim {} is too small for rgc (needs {need})", h.output_dim);
+    }
+    if h.dim_in != net.backbone.feature_dim() {
+        bail!("gs_head.dim_in {} does not match the backbone's feature size {}", h.dim_in, net.backbone.feature_dim());
+    }
+    net.rgc = Some(rgc);
+    Ok(())
 }

@@ -19,3 +19,4 @@ pub mod progress;
 pub mod bench;
 pub mod pipeline;
 pub mod render;
+pub mod train;

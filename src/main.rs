@@ -99,6 +99,12 @@ struct BenchArgs {
     repeats: usize,
     #[arg(long)]
     threads: Option<usize>,
+    /// Time one RGC training step (forward, render, losses, backward) instead of inference.
+    #[arg(long)]
+    train: bool,
+    /// With --train: render on the wgpu adapter instead of the CPU reference.
+    #[arg(long)]
+    gpu: bool,
 }
 
 fn bench(args: BenchArgs) -> Result<()> {
@@ -109,6 +115,12 @@ fn bench(args: BenchArgs) -> Result<()> {
         .map(|v| v.trim().parse::<usize>().with_context(|| format!("--views: `{v}` is not a number")))
         .collect::<Result<Vec<_>>>()?;
     anyhow::ensure!(views.iter().all(|&v| v > 0), "--views must be positive");
+    if args.train {
+        for row in nodrift3r::bench::run_train_step(&args.preset, &views, args.res, args.gpu)? {
+            println!("{}", nodrift3r::bench::format_train_row(&args.preset, &row));
+        }
+        return Ok(());
+    }
     for row in nodrift3r::bench::run(&args.preset, &views, args.res, args.repeats)? {
         println!("{}", nodrift3r::bench::format_row(&args.preset, &row));
     }

@@ -1,6 +1,7 @@
 //! `nodrift3r render`: Gaussian scenes (`.ply`) to images through splat-wgpu, for the cameras of a
 //! `cameras.json` and/or an orbit around the scene (frames plus an animated GIF).
 
+use crate::geometry::quantile::quantile;
 use anyhow::{bail, Context, Result};
 use image::{codecs::gif::GifEncoder, Delay, Frame, ImageBuffer, Luma, Rgb, RgbImage, RgbaImage};
 use std::path::{Path, PathBuf};
@@ -110,20 +111,11 @@ fn scene_extent(g: &Gaussians) -> Result<([f32; 3], f32)> {
     if g.is_empty() {
         bail!("the scene has no Gaussians to orbit around");
     }
-    let median = |axis: usize| {
-        let mut v: Vec<f32> = g.means.iter().map(|m| m[axis]).filter(|v| v.is_finite()).collect();
-        v.sort_by(|a, b| a.total_cmp(b));
-        v.get(v.len() / 2).copied().unwrap_or(0.0)
-    };
+    let finite_quantile = |v: Vec<f32>, q: f64| quantile(&v.into_iter().filter(|v| v.is_finite()).collect::<Vec<_>>(), q).ok();
+    let median = |axis: usize| finite_quantile(g.means.iter().map(|m| m[axis]).collect(), 0.5).unwrap_or(0.0);
     let c = [median(0), median(1), median(2)];
-    let mut d: Vec<f32> = g
-        .means
-        .iter()
-        .map(|m| ((m[0] - c[0]).powi(2) + (m[1] - c[1]).powi(2) + (m[2] - c[2]).powi(2)).sqrt())
-        .filter(|v| v.is_finite())
-        .collect();
-    d.sort_by(|a, b| a.total_cmp(b));
-    let r = d.get(d.len() * 9 / 10).copied().unwrap_or(1.0).max(1e-3);
+    let d: Vec<f32> = g.means.iter().map(|m| ((m[0] - c[0]).powi(2) + (m[1] - c[1]).powi(2) + (m[2] - c[2]).powi(2)).sqrt()).collect();
+    let r = finite_quantile(d, 0.9).unwrap_or(1.0).max(1e-3);
     Ok((c, r))
 }
 

@@ -272,3 +272,118 @@ impl SimpleBackend for RandomWeights {
         true
     }
 }
+
+/// The trainable parameters handed out by a [`Trainable`] backend, by stored name (one `Var` per key: the
+/// release's shared LayerNorm, read under four names, is one parameter).
+#[derive(Clone, Default)]
+pub struct TrainableVars(Arc<Mutex<BTreeMap<String, candle_core::Var>>>);
+
+impl TrainableVars {
+    pub fn named(&self) -> Vec<(String, candle_core::Var)> {
+        self.0.lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect()
+    }
+    pub fn len(&self) -> usize {
+        self.0.lock().unwrap().len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn get(&self, name: &str) -> Option<candle_core::Var> {
+        self.0.lock().unwrap().get(name).cloned()
+    }
+    /// A VarBuilder over the same storage, detached: a network built from it records no graph and takes every fast
+    /// path (the evaluation mode of a model being trained).
+    pub fn detached_var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'static> {
+        let map = self.0.lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+        VarBuilder::from_backend(Box::new(Detached(map)), dtype, device.clone())
+    }
+}
+
+/// Detached copies (sharing storage) of trainable tensors, looked up by stored name.
+struct Detached(BTreeMap<String, Tensor>);
+
+impl SimpleBackend for Detached {
+    fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let t = self.get_unchecked(name, dtype, dev)?;
+        if t.dims() != s.dims() {
+            candle_core::bail!("`{name}` is {:?}, requested {:?}", t.dims(), s.dims());
+        }
+        Ok(t)
+    }
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let t = self.0.get(stored_name(name).as_ref()).ok_or_else(|| candle_core::Error::Msg(format!("no trained tensor `{name}`")))?;
+        t.to_dtype(dtype)?.to_device(dev)
+    }
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.0.contains_key(stored_name(name).as_ref())
+    }
+}
+
+/// Wraps any weight backend so that every tensor it hands out is a trainable `Var` (the network built from it
+/// tracks gradients), one per stored key.
+pub struct Trainable<B> {
+    inner: B,
+    vars: TrainableVars,
+}
+
+impl<B: SimpleBackend + 'static> Trainable<B> {
+    pub fn new(inner: B) -> (Self, TrainableVars) {
+        let vars = TrainableVars::default();
+        (Self { inner, vars: vars.clone() }, vars)
+    }
+    pub fn var_builder(self, dtype: DType, device: &Device) -> VarBuilder<'static> {
+        VarBuilder::from_backend(Box::new(self), dtype, device.clone())
+    }
+}
+
+impl<B: SimpleBackend> SimpleBackend for Trainable<B> {
+    fn get(&self, s: Shape, name: &str, init: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let key = stored_name(name).into_owned();
+        if let Some(v) = self.vars.0.lock().unwrap().get(&key) {
+            if v.dims() != s.dims() {
+                candle_core::bail!("`{key}` requested as {:?} and as {:?}", v.dims(), s.dims());
+            }
+            return Ok(v.as_tensor().clone());
+        }
+        let var = candle_core::Var::from_tensor(&self.inner.get(s, name, init, dtype, dev)?)?;
+        self.vars.0.lock().unwrap().insert(key, var.clone());
+        Ok(var.as_tensor().clone())
+    }
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.inner.get_unchecked(name, dtype, dev)
+    }
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.inner.contains_tensor(name)
+    }
+}
+
+impl StrictLoader {
+    /// A strict loader whose tensors are trainable `Var`s.
+    pub fn trainable(file: &Path, dtype: DType, device: &Device) -> Result<(Self, TrainableVars)> {
+        let backend = StrictSafetensors::open(file)?;
+        let inventory = backend.inventory();
+        let used = backend.used_handle();
+        let (backend, vars) = Trainable::new(backend);
+        let vb = backend.var_builder(dtype, device);
+        Ok((Self { vb, file: file.to_path_buf(), inventory, used }, vars))
+    }
+}
+
+#[cfg(test)]
+mod trainable_tests {
+    use super::*;
+
+    #[test]
+    fn one_var_per_stored_key_and_gradients_flow() {
+        let (backend, vars) = Trainable::new(RandomWeights::new(1, 0.1));
+        let vb = backend.var_builder(DType::F64, &Device::Cpu);
+        let a = vb.get(4, "head.scratch.output_conv2_aux.0.2.weight").unwrap();
+        let b = vb.get(4, "head.scratch.output_conv2_aux.3.2.weight").unwrap();
+        assert_eq!(vars.len(), 1, "the aliased LayerNorm must be one parameter");
+        assert_eq!(a.id(), b.id());
+        assert!(vb.get(5, "head.scratch.output_conv2_aux.2.2.weight").is_err(), "shape conflicts are errors");
+        let g = (a.sum_all().unwrap() + b.sum_all().unwrap()).unwrap().backward().unwrap();
+        let var = vars.get("head.scratch.output_conv2_aux.0.2.weight").unwrap();
+        assert_eq!(g.get(var.as_tensor()).unwrap().to_vec1::<f64>().unwrap(), vec![2.0; 4]);
+    }
+}

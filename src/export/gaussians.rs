@@ -6,16 +6,8 @@
 //! so a viewer shows what DA3's renderer showed during training (DA3_SPEC d.3 step 6).
 
 use anyhow::{bail, Result};
+use crate::geometry::quantile::quantile;
 use crate::prediction::Prediction;
-
-/// torch.quantile (linear interpolation) of one view's depths.
-fn quantile(values: &[f32], q: f64) -> f32 {
-    let mut v = values.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    let rank = q * (v.len() - 1) as f64;
-    let (lo, hi) = (rank.floor() as usize, rank.ceil() as usize);
-    v[lo] + (rank - lo as f64) as f32 * (v[hi] - v[lo])
-}
 
 /// Flat indices (view, row, column order) of the Gaussians the reference exporter keeps.
 pub fn selected_indices(depth: &[f32], views: usize, h: usize, w: usize, depth_quantile: f64) -> Vec<usize> {
@@ -24,7 +16,8 @@ pub fn selected_indices(depth: &[f32], views: usize, h: usize, w: usize, depth_q
     let mut keep = Vec::new();
     for v in 0..views {
         let d = &depth[v * h * w..(v + 1) * h * w];
-        let limit = quantile(d, depth_quantile);
+        // torch.quantile in f32 of one view's depths; a NaN depth keeps nothing of that view
+        let Ok(limit) = quantile(d, depth_quantile) else { continue };
         for r in th..h - th {
             for c in tw..w - tw {
                 if d[r * w + c] <= limit {

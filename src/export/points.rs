@@ -2,6 +2,7 @@
 //! keep pixels with finite depth > 0 and conf >= clamp(1.05, p40(conf), p90(conf)), at most
 //! `max_points` (a seeded uniform subsample). Points are in the world frame (OpenCV axes).
 
+use crate::geometry::quantile::quantile;
 use anyhow::{bail, Result};
 use rand::{rngs::StdRng, seq::index::sample, SeedableRng};
 
@@ -23,17 +24,10 @@ impl Default for PointsOptions {
     }
 }
 
-/// numpy's default (linear) percentile.
+/// numpy's default (linear) percentile, in f64; NaN for an empty or NaN-holding input.
 pub fn percentile(values: &[f32], q: f64) -> f64 {
-    let mut v: Vec<f64> = values.iter().map(|&x| x as f64).collect();
-    v.sort_by(|a, b| a.total_cmp(b));
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let pos = q / 100.0 * (v.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+    let v: Vec<f64> = values.iter().map(|&x| x as f64).collect();
+    quantile(&v, q / 100.0).unwrap_or(f64::NAN)
 }
 
 pub struct ColoredPoints {

@@ -10,11 +10,13 @@
 //! - [`ray_pose`] + [`sampler`]: the ray-map → camera RANSAC solver and its random sources.
 //! - [`umeyama`] (+ [`numpy_rng`]): Sim(3) pose alignment and the API's input-pose post-processing.
 //! - [`sh_rotation`]: SH rotation matrices for degree <= 2 (e3nn conventions).
+//! - [`quantile`]: the linear-interpolation quantile (numpy / torch), also as indices for tensor gathers.
 //! - [`torch_sort`]: torch's CPU `argsort(descending=True)`, tie order included.
 
 pub mod extrinsics;
 pub mod numpy_rng;
 pub mod pose_encoding;
+pub mod quantile;
 pub mod ray_pose;
 pub mod rotation;
 pub mod sampler;

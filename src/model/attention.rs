@@ -5,6 +5,10 @@
 //! runs as single-threaded gemm calls with the softmax done in place, and pairs run in parallel: candle's
 //! batched matmul parallelises inside each small product instead, which left local attention (96 products
 //! of 257x64x257 for DA3-LARGE at 6 views) far below the gemm's throughput.
+//!
+//! Tracked inputs go through `RecomputedAttention`: its backward recomputes the scores chunk by chunk instead of
+//! keeping them, so a training step's memory grows linearly with the number of views (a global block over S views
+//! would otherwise keep S²·Np² scores per head).
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -19,10 +23,76 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Resul
     let fast = q.device().is_cpu()
         && q.dtype() == candle_core::DType::F32
         && !(q.track_op() || k.track_op() || v.track_op());
+    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     if fast {
-        q.contiguous()?.apply_op3_no_bwd(&k.contiguous()?, &v.contiguous()?, &CpuAttention)
+        q.apply_op3_no_bwd(&k, &v, &CpuAttention)
+    } else if q.track_op() || k.track_op() || v.track_op() {
+        q.apply_op3(&k, &v, RecomputedAttention)
     } else {
-        chunked_attention(q, k, v)
+        chunked_attention(&q, &k, &v)
+    }
+}
+
+/// Query rows per chunk of the recomputing backward, sized like the forward's score blocks.
+fn query_chunk(b: usize, h: usize, n: usize, nk: usize) -> usize {
+    (MAX_SCORE_ELEMS / (b * h * nk).max(1)).clamp(1, n)
+}
+
+/// Attention whose backward recomputes softmax(q kᵀ/√d) per query chunk (flash-attention's trade: one more
+/// q·kᵀ product instead of keeping every score).
+struct RecomputedAttention;
+
+fn storage_tensor(s: &CpuStorage, l: &Layout) -> Result<Tensor> {
+    let (a, b) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("attention: contiguous inputs only".into()))?;
+    let dev = candle_core::Device::Cpu;
+    match s {
+        CpuStorage::F32(d) => Tensor::from_slice(&d[a..b], l.shape(), &dev),
+        CpuStorage::F64(d) => Tensor::from_slice(&d[a..b], l.shape(), &dev),
+        _ => candle_core::bail!("attention: f32 or f64 only"),
+    }
+}
+
+impl CustomOp3 for RecomputedAttention {
+    fn name(&self) -> &'static str {
+        "recomputed-attention"
+    }
+
+    fn cpu_fwd(&self, q: &CpuStorage, lq: &Layout, k: &CpuStorage, lk: &Layout, v: &CpuStorage, lv: &Layout) -> Result<(CpuStorage, Shape)> {
+        if matches!(q, CpuStorage::F32(_)) {
+            return CpuAttention.cpu_fwd(q, lq, k, lk, v, lv);
+        }
+        let out = chunked_attention(&storage_tensor(q, lq)?, &storage_tensor(k, lk)?, &storage_tensor(v, lv)?)?;
+        let (storage, layout) = out.storage_and_layout();
+        let candle_core::Storage::Cpu(cpu) = &*storage else { candle_core::bail!("attention: CPU storage expected") };
+        debug_assert!(layout.is_contiguous() && layout.start_offset() == 0);
+        Ok((cpu.clone(), out.shape().clone()))
+    }
+
+    fn bwd(&self, q: &Tensor, k: &Tensor, v: &Tensor, _out: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (q, k, v, grad) = (q.detach(), k.detach(), v.detach(), grad.detach());
+        let (b, h, n, d) = q.dims4()?;
+        let nk = k.dim(2)?;
+        let scale = 1.0 / (d as f64).sqrt();
+        let kt = k.t()?.contiguous()?;
+        let chunk = query_chunk(b, h, n, nk);
+        let (mut dq, mut dk, mut dv) = (Vec::new(), k.zeros_like()?, v.zeros_like()?);
+        let mut start = 0;
+        while start < n {
+            let len = chunk.min(n - start);
+            let qc = q.narrow(2, start, len)?;
+            let go = grad.narrow(2, start, len)?.contiguous()?;
+            let p = candle_nn::ops::softmax_last_dim(&(qc.matmul(&kt)? * scale)?)?; // [b, h, len, nk]
+            let o = p.matmul(&v)?;
+            dv = (dv + p.t()?.matmul(&go)?)?;
+            let dp = go.matmul(&v.t()?)?;
+            let row = (&go * &o)?.sum_keepdim(3)?;
+            let ds = (&p * dp.broadcast_sub(&row)?)?;
+            dq.push((ds.matmul(&k)? * scale)?);
+            dk = (dk + (ds.t()?.matmul(&qc)? * scale)?)?;
+            start += len;
+        }
+        let dq = if dq.len() == 1 { dq.pop().unwrap() } else { Tensor::cat(&dq, 2)? };
+        Ok((Some(dq), Some(dk), Some(dv)))
     }
 }
 

@@ -11,7 +11,7 @@ use super::block::{Block, BlockOptions};
 use super::ops::{Conv2d, LayerNorm};
 use super::ref_view::{select_reference_view, RefViewStrategy};
 use super::rope::RopeTables;
-use super::Trace;
+use super::{Recorder, Trace};
 use crate::config::BackboneConfig;
 
 /// DINOv2's historical +0.1 in the position-embedding scale factor.
@@ -88,41 +88,30 @@ impl Backbone {
         &self.cfg
     }
 
-    /// Learned position embedding resized to a ph x pw grid: [1, 1+Np, D].
+    /// Learned position embedding resized to a ph x pw grid: [1, 1+Np, D]. The bicubic resize is two products
+    /// with fixed tap matrices (`Wy · grid · Wxᵀ`), so the table keeps its gradient at any input size.
     pub fn interpolated_pos_embed(&self, ph: usize, pw: usize) -> Result<Tensor> {
         let d = self.cfg.embed_dim;
         let m = self.cfg.img_size / self.cfg.patch_size;
         if ph == m && pw == m {
             return Ok(self.pos_embed.clone());
         }
-        let dtype = self.pos_embed.dtype();
-        let table = self.pos_embed.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-        let (cls, grid) = table.split_at(d);
-        let wy = bicubic_weights(m, ph, POS_EMBED_OFFSET);
-        let wx = bicubic_weights(m, pw, POS_EMBED_OFFSET);
-        // separable: rows first ([ph, m, d]), then columns ([ph, pw, d])
-        let mut rows = vec![0f32; ph * m * d];
-        for (y, taps) in wy.iter().enumerate() {
-            for &(i, w) in taps {
-                let src = &grid[i * m * d..(i + 1) * m * d];
-                let dst = &mut rows[y * m * d..(y + 1) * m * d];
-                dst.iter_mut().zip(src).for_each(|(o, s)| *o += w * s);
-            }
-        }
-        let mut out = Vec::with_capacity((1 + ph * pw) * d);
-        out.extend_from_slice(cls);
-        let mut cell = vec![0f32; d];
-        for y in 0..ph {
-            for taps in &wx {
-                cell.iter_mut().for_each(|v| *v = 0.0);
-                for &(j, w) in taps {
-                    let src = &rows[(y * m + j) * d..(y * m + j + 1) * d];
-                    cell.iter_mut().zip(src).for_each(|(o, s)| *o += w * s);
+        let dev = self.pos_embed.device();
+        let dt = self.pos_embed.dtype();
+        let taps = |out: usize| -> Result<Tensor> {
+            let mut w = vec![0f32; out * m];
+            for (o, t) in bicubic_weights(m, out, POS_EMBED_OFFSET).iter().enumerate() {
+                for &(i, wt) in t {
+                    w[o * m + i] += wt;
                 }
-                out.extend_from_slice(&cell);
             }
-        }
-        Tensor::from_vec(out, (1, 1 + ph * pw, d), self.pos_embed.device())?.to_dtype(dtype)
+            Tensor::from_vec(w, (out, m), dev)?.to_dtype(dt)
+        };
+        let cls = self.pos_embed.narrow(1, 0, 1)?;
+        let grid = self.pos_embed.narrow(1, 1, m * m)?.reshape((m, m * d))?;
+        let rows = taps(ph)?.matmul(&grid)?.reshape((ph, m, d))?; // [ph, m, d]
+        let cells = taps(pw)?.unsqueeze(0)?.broadcast_as((ph, pw, m))?.contiguous()?.matmul(&rows)?; // [ph, pw, d]
+        Tensor::cat(&[cls, cells.reshape((1, ph * pw, d))?], 1)
     }
 
     /// Patch embedding + cls token + position embedding: [S, 1+Np, D] from images [S, 3, H, W].
@@ -132,7 +121,7 @@ impl Backbone {
         let (ph, pw) = (h / p, w / p);
         let d = self.cfg.embed_dim;
         let patches = self.patch_embed.forward(images)?.flatten_from(2)?.transpose(1, 2)?; // [S, Np, D]
-        record(trace, "bb.patch_embed", &patches)?;
+        trace.record("bb.patch_embed", &patches);
         let cls = self.cls_token.broadcast_as((s, 1, d))?;
         let tokens = Tensor::cat(&[&cls, &patches], 1)?;
         // the reference skips the resize only for square inputs with the native patch count
@@ -141,9 +130,9 @@ impl Backbone {
         } else {
             self.interpolated_pos_embed(ph, pw)?
         };
-        record(trace, "bb.pos_embed", &pos)?;
+        trace.record("bb.pos_embed", &pos);
         let tokens = tokens.broadcast_add(&pos)?;
-        record(trace, "bb.tokens", &tokens.unsqueeze(0)?)?;
+        trace.record("bb.tokens", &tokens.unsqueeze(0)?);
         Ok(tokens)
     }
 
@@ -175,7 +164,7 @@ impl Backbone {
             if let Some(alt) = self.cfg.alt_start {
                 if i + 1 == alt && s >= 3 && camera_condition.is_none() {
                     let cls = x.narrow(1, 0, 1)?.squeeze(1)?;
-                    record(&mut trace, "bb.cls_for_select", &cls.unsqueeze(0)?)?;
+                    trace.record("bb.cls_for_select", &cls.unsqueeze(0)?);
                     reference_view = select_reference_view(&cls, strategy)?;
                     let perm = reference_first_order(s, reference_view);
                     x = index_views(&x, &perm, dev)?;
@@ -204,7 +193,7 @@ impl Backbone {
                 x = blk.forward(&x, rope.then_some(&rope_local))?;
                 local_x = x.clone();
             }
-            record(&mut trace, &format!("bb.block{i}"), &x.unsqueeze(0)?)?;
+            trace.record(&format!("bb.block{i}"), &x.unsqueeze(0)?);
             if self.cfg.out_layers.contains(&i) {
                 let mut out_x = if self.cfg.cat_token { Tensor::cat(&[&local_x, &x], D::Minus1)? } else { x.clone() };
                 if let Some(perm) = &order {
@@ -232,18 +221,11 @@ impl Backbone {
             })
             .collect::<Result<Vec<_>>>()?;
         for (j, l) in layers.iter().enumerate() {
-            record(&mut trace, &format!("bb.feat{j}"), &l.patches.unsqueeze(0)?)?;
-            record(&mut trace, &format!("bb.camtok{j}"), &l.camera_token.unsqueeze(0)?)?;
+            trace.record(&format!("bb.feat{j}"), &l.patches.unsqueeze(0)?);
+            trace.record(&format!("bb.camtok{j}"), &l.camera_token.unsqueeze(0)?);
         }
         Ok(BackboneOutput { layers, reference_view })
     }
-}
-
-fn record(trace: &mut Option<&mut Trace>, name: &str, t: &Tensor) -> Result<()> {
-    if let Some(tr) = trace.as_deref_mut() {
-        tr.insert(name.to_string(), t.clone());
-    }
-    Ok(())
 }
 
 /// [b, 0, 1, .., b-1, b+1, ..]: the reference view first, the others in their order.

@@ -4,11 +4,11 @@
 
 use anyhow::{ensure, Context};
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 use nalgebra::{Matrix3, Matrix3x4};
 
 use super::block::{Block, BlockOptions};
-use super::dpt::DiffLayerNorm;
+use super::ops::{gelu_erf, linear, LayerNorm, Linear};
 use crate::config::FfnKind;
 use crate::geometry::pose_encoding::{extri_intri_to_pose_encoding, pose_encoding_to_extri_intri};
 
@@ -30,7 +30,7 @@ pub struct CameraDec {
 impl CameraDec {
     /// `vb` at `model.cam_dec`; `dim_in` = 2·D for cat-token models.
     pub fn new(vb: VarBuilder, dim_in: usize) -> anyhow::Result<Self> {
-        let lin = |name: &str, out: usize| candle_nn::linear(dim_in, out, vb.pp(name));
+        let lin = |name: &str, out: usize| linear(vb.pp(name), dim_in, out);
         Ok(Self {
             backbone: [lin("backbone.0", dim_in)?, lin("backbone.2", dim_in)?],
             fc_t: lin("fc_t", 3)?,
@@ -60,9 +60,9 @@ impl CameraDec {
 pub struct CameraEnc {
     pose_fc1: Linear,
     pose_fc2: Linear,
-    token_norm: DiffLayerNorm,
+    token_norm: LayerNorm,
     trunk: Vec<Block>,
-    trunk_norm: DiffLayerNorm,
+    trunk_norm: LayerNorm,
 }
 
 impl CameraEnc {
@@ -81,11 +81,11 @@ impl CameraEnc {
             .map(|i| Block::new(vb.pp(format!("trunk.{i}")), &opts))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
-            pose_fc1: candle_nn::linear(POSE_ENC_DIM, dim_out / 2, vb.pp("pose_branch.fc1"))?,
-            pose_fc2: candle_nn::linear(dim_out / 2, dim_out, vb.pp("pose_branch.fc2"))?,
-            token_norm: DiffLayerNorm::new(dim_out, CAM_ENC_LN_EPS, vb.pp("token_norm"))?,
+            pose_fc1: linear(vb.pp("pose_branch.fc1"), POSE_ENC_DIM, dim_out / 2)?,
+            pose_fc2: linear(vb.pp("pose_branch.fc2"), dim_out / 2, dim_out)?,
+            token_norm: LayerNorm::new(vb.pp("token_norm"), dim_out, CAM_ENC_LN_EPS)?,
             trunk,
-            trunk_norm: DiffLayerNorm::new(dim_out, CAM_ENC_LN_EPS, vb.pp("trunk_norm"))?,
+            trunk_norm: LayerNorm::new(vb.pp("trunk_norm"), dim_out, CAM_ENC_LN_EPS)?,
         })
     }
 
@@ -93,7 +93,7 @@ impl CameraEnc {
     pub fn forward(&self, pose_enc: &Tensor) -> anyhow::Result<Tensor> {
         let (_, _, k) = pose_enc.dims3().context("CameraEnc input must be [B, S, 9]")?;
         ensure!(k == POSE_ENC_DIM, "CameraEnc input has {k} values per view, expected {POSE_ENC_DIM}");
-        let x = self.pose_fc2.forward(&self.pose_fc1.forward(pose_enc)?.gelu_erf()?)?;
+        let x = self.pose_fc2.forward(&gelu_erf(&self.pose_fc1.forward(pose_enc)?)?)?;
         let mut x = self.token_norm.forward(&x)?;
         for b in &self.trunk {
             x = b.forward(&x, None)?;
@@ -129,4 +129,100 @@ pub fn encode_cameras(
         v.extend(extri_intri_to_pose_encoding(w2c, k, height, width).iter().map(|&x| x as f32));
     }
     Ok(Tensor::from_vec(v, (1, cameras.len(), POSE_ENC_DIM), device)?)
+}
+
+/// Differentiable counterpart of `decode_pose_encoding`: pose encodings `[V, 9]` -> (w2c `[V, 3, 4]`, pixel K
+/// `[V, 3, 3]`) as tensors, so a rendering loss reaches the camera decoder. Same maths as the f64 host decode
+/// (c2w = [R(q) | t], w2c = [Rᵀ | −Rᵀt], f = (size/2)/max(tan(fov/2), 1e-6), principal point at the centre).
+pub fn decode_pose_encoding_tensor(pose_enc: &Tensor, height: usize, width: usize) -> anyhow::Result<(Tensor, Tensor)> {
+    let (v, k) = pose_enc.dims2().context("pose encoding must be [V, 9]")?;
+    ensure!(k == POSE_ENC_DIM, "pose encoding has {k} values per view, expected {POSE_ENC_DIM}");
+    let col = |i: usize| pose_enc.narrow(1, i, 1); // [V, 1]
+    let (qi, qj, qk, qr) = (col(3)?, col(4)?, col(5)?, col(6)?);
+    let two_s = ((&qi.sqr()? + &qj.sqr()?)? + (&qk.sqr()? + &qr.sqr()?)?)?.recip()? * 2.0;
+    let two_s = two_s?;
+    let prod = |a: &Tensor, b: &Tensor| -> candle_core::Result<Tensor> { (a * b)?.mul(&two_s) };
+    let one_minus = |a: &Tensor, b: &Tensor| -> candle_core::Result<Tensor> { prod(a, a)?.add(&prod(b, b)?)?.affine(-1.0, 1.0) };
+    let r = Tensor::cat(
+        &[
+            one_minus(&qj, &qk)?,
+            (prod(&qi, &qj)? - prod(&qk, &qr)?)?,
+            (prod(&qi, &qk)? + prod(&qj, &qr)?)?,
+            (prod(&qi, &qj)? + prod(&qk, &qr)?)?,
+            one_minus(&qi, &qk)?,
+            (prod(&qj, &qk)? - prod(&qi, &qr)?)?,
+            (prod(&qi, &qk)? - prod(&qj, &qr)?)?,
+            (prod(&qj, &qk)? + prod(&qi, &qr)?)?,
+            one_minus(&qi, &qj)?,
+        ],
+        1,
+    )?
+    .reshape((v, 3, 3))?; // c2w rotation
+    let t = pose_enc.narrow(1, 0, 3)?.unsqueeze(2)?; // [V, 3, 1]
+    let rt = r.transpose(1, 2)?.contiguous()?;
+    let w2c = Tensor::cat(&[rt.clone(), rt.matmul(&t)?.neg()?], 2)?;
+    let focal = |fov: Tensor, size: usize| -> candle_core::Result<Tensor> {
+        let half = (fov * 0.5)?;
+        let tan = (half.sin()? / half.cos()?)?.maximum(1e-6)?;
+        tan.recip()? * (size as f64 / 2.0)
+    };
+    let fy = focal(col(7)?, height)?;
+    let fx = focal(col(8)?, width)?;
+    let zeros = fx.zeros_like()?;
+    let ones = fx.ones_like()?;
+    let (cx, cy) = ((&ones * (width as f64 / 2.0))?, (&ones * (height as f64 / 2.0))?);
+    let k = Tensor::cat(&[fx, zeros.clone(), cx, zeros.clone(), fy, cy, zeros.clone(), zeros, ones], 1)?.reshape((v, 3, 3))?;
+    Ok((w2c, k))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn encodings() -> Tensor {
+        let v = vec![0.3, -0.2, 1.1, 0.1, -0.3, 0.2, 0.9, 0.8, 1.0, -0.5, 0.4, 0.0, -0.6, 0.1, 0.5, 0.7, 1.2, 0.6];
+        Tensor::from_vec(v, (2, 9), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn tensor_decode_matches_the_host_decode() {
+        let enc = encodings();
+        let (w2c, k) = decode_pose_encoding_tensor(&enc, 30, 40).unwrap();
+        let host = decode_pose_encoding(&enc, 30, 40).unwrap();
+        let (w2c, k) = (w2c.to_vec3::<f64>().unwrap(), k.to_vec3::<f64>().unwrap());
+        for (v, (e, kk)) in host.iter().enumerate() {
+            for r in 0..3 {
+                for c in 0..4 {
+                    assert!((w2c[v][r][c] - e[(r, c)]).abs() < 1e-12, "w2c[{v}][{r}][{c}]");
+                }
+                for c in 0..3 {
+                    assert!((k[v][r][c] - kk[(r, c)]).abs() < 1e-9, "K[{v}][{r}][{c}]");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tensor_decode_gradient_matches_finite_differences() {
+        let enc = encodings();
+        let probe_e = Tensor::randn(0f64, 1.0, (2, 3, 4), &Device::Cpu).unwrap();
+        let probe_k = Tensor::randn(0f64, 1.0, (2, 3, 3), &Device::Cpu).unwrap();
+        let loss = |x: &Tensor| {
+            let (e, k) = decode_pose_encoding_tensor(x, 30, 40).unwrap();
+            ((e * &probe_e).unwrap().sum_all().unwrap() + (k * &probe_k).unwrap().sum_all().unwrap() * 0.01).unwrap()
+        };
+        let var = Var::from_tensor(&enc).unwrap();
+        let g = loss(var.as_tensor()).backward().unwrap().get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let flat = enc.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for i in 0..flat.len() {
+            let at = |d: f64| {
+                let mut p = flat.clone();
+                p[i] += d;
+                loss(&Tensor::from_vec(p, (2, 9), &Device::Cpu).unwrap()).to_scalar::<f64>().unwrap()
+            };
+            let fd = (at(1e-6) - at(-1e-6)) / 2e-6;
+            assert!((g[i] - fd).abs() <= 1e-6 * (1.0 + fd.abs()), "d/d enc[{i}]: {} vs {fd}", g[i]);
+        }
+    }
 }

@@ -250,7 +250,7 @@ fn sh_block_transposed(c2w_rot: &Matrix3<f64>, sh_degree: usize, d_sh: usize) ->
 }
 
 /// SH mask: 1 for degree 0, 0.1·0.25^l for degree l.
-fn sh_mask(sh_degree: usize) -> Vec<f32> {
+pub(crate) fn sh_mask(sh_degree: usize) -> Vec<f32> {
     (0..=sh_degree)
         .flat_map(|l| std::iter::repeat_n(if l == 0 { 1.0 } else { (0.1 * 0.25f64.powi(l as i32)) as f32 }, 2 * l + 1))
         .collect()

@@ -13,7 +13,8 @@ use super::camera::{decode_pose_encoding, encode_cameras, CameraDec, CameraEnc};
 use super::dpt::{mono_sky_fill, nested_combine, DptConfig, DualDpt, Dpt, GsDpt, GsDptOutput};
 use super::gs_adapter::{GaussianAdapter, GaussianAdapterConfig, Gaussians};
 use super::ref_view::RefViewStrategy;
-use super::Trace;
+use super::rgc::rgc_gaussians;
+use super::{Recorder, Trace};
 use crate::config::{HeadConfig, HeadKind, ModelConfig, NetConfig};
 use crate::geometry::ray_pose::ray_pose_cameras;
 use crate::geometry::sampler::SeededSampler;
@@ -80,7 +81,7 @@ pub struct Da3Net {
     gs_adapter: Option<GaussianAdapter>,
 }
 
-fn dpt_config(h: &HeadConfig, patch_size: usize) -> DptConfig {
+pub(crate) fn dpt_config(h: &HeadConfig, patch_size: usize) -> DptConfig {
     DptConfig { patch_size, ..DptConfig::new(h.dim_in, h.features, h.out_channels, h.output_dim) }
 }
 
@@ -98,6 +99,9 @@ impl Da3Net {
         let cam_enc =
             cfg.cam_enc.map(|d| CameraEnc::new(vb.pp("cam_enc"), d, CAM_ENC_HEADS, CAM_ENC_DEPTH)).transpose()?;
         let gs_head = cfg.gs_head.as_ref().map(|h| GsDpt::new(vb.pp("gs_head"), &dpt_config(h, p))).transpose()?;
+        if cfg.rgc.is_some() && !matches!(head, MainHead::Dual(_)) {
+            bail!("an RGC model needs a DualDPT main head (depth + ray map)");
+        }
         let gs_adapter = match &cfg.gs_adapter {
             Some(a) if a.pred_color => bail!("gs_adapter.pred_color = true is not supported (no release uses it)"),
             Some(a) => Some(GaussianAdapter::new(GaussianAdapterConfig {
@@ -141,7 +145,7 @@ impl Da3Net {
                 }
                 let enc_in = encode_cameras(cams, h, w, images.device())?.to_dtype(images.dtype())?;
                 let tok = enc.forward(&enc_in)?;
-                record(&mut trace, "cond.cam_enc", &tok);
+                trace.record("cond.cam_enc", &tok);
                 Some(tok.squeeze(0)?)
             }
             (Some(_), None) => bail!("this model has no camera encoder, so it cannot be conditioned on cameras"),
@@ -178,7 +182,7 @@ impl Da3Net {
             }
             MainHead::Single(head) => {
                 let o = head.forward(&feats, ph, pw, h, w)?;
-                record(&mut trace, "depth_before_sky_fill", &o.depth);
+                trace.record("depth_before_sky_fill", &o.depth);
                 let depth = mono_sky_fill(&o.depth, &o.sky, &mut rng)?;
                 NetOutput {
                     depth_conf: depth.ones_like()?,
@@ -216,31 +220,32 @@ impl Da3Net {
         lap("pose", &mut timings);
 
         if opts.infer_gs {
-            let (Some(gs), Some(adapter)) = (&self.gs_head, &self.gs_adapter) else {
-                bail!("this model has no Gaussian head (only DA3-GIANT models do)")
-            };
-            let cams = out.cameras.as_ref().context("the Gaussian head needs predicted cameras")?;
+            let gs = self.gs_head.as_ref().context("this model has no Gaussian head (DA3-GIANT and RGC models have one)")?;
             let raw = gs.forward(&feats, images, ph, pw, h, w)?;
-            // With known cameras, the reference rescales the lifted Gaussians by the Sim(3) scale between
-            // the given and the predicted poses.
-            let pose_scale = condition.and_then(|c| {
-                let given: Vec<_> = c.iter().map(|(e, _)| *e).collect();
-                let predicted: Vec<_> = cams.iter().map(|(e, _)| *e).collect();
-                gs_pose_scale(&given, &predicted)
+            out.gaussians = Some(match (&self.cfg.rgc, &self.gs_adapter) {
+                (Some(rgc), _) => {
+                    let ray = out.ray.as_ref().context("RGC Gaussians need a ray head (DualDPT)")?;
+                    rgc_gaussians(rgc, &raw, ray, &out.depth, images)?
+                }
+                (None, Some(adapter)) => {
+                    let cams = out.cameras.as_ref().context("the Gaussian head needs predicted cameras")?;
+                    // With known cameras, the reference rescales the lifted Gaussians by the Sim(3) scale between
+                    // the given and the predicted poses.
+                    let pose_scale = condition.and_then(|c| {
+                        let given: Vec<_> = c.iter().map(|(e, _)| *e).collect();
+                        let predicted: Vec<_> = cams.iter().map(|(e, _)| *e).collect();
+                        gs_pose_scale(&given, &predicted)
+                    });
+                    let scales = pose_scale.map(|s| vec![s]);
+                    adapter.forward(cams, &out.depth, &raw.raw_gs, &raw.raw_gs_conf, 1, scales.as_deref())?
+                }
+                (None, None) => bail!("this model's Gaussian head has no adapter"),
             });
-            let scales = pose_scale.map(|s| vec![s]);
-            out.gaussians = Some(adapter.forward(cams, &out.depth, &raw.raw_gs, &raw.raw_gs_conf, 1, scales.as_deref())?);
             out.gaussians_raw = Some(raw);
             lap("gaussian head", &mut timings);
         }
         out.timings = timings;
         Ok(out)
-    }
-}
-
-fn record(trace: &mut Option<&mut Trace>, name: &str, t: &Tensor) {
-    if let Some(tr) = trace.as_deref_mut() {
-        tr.insert(name.to_string(), t.clone());
     }
 }
 
@@ -300,8 +305,8 @@ impl Da3Model {
                 let metric_opts = NetOptions { use_ray_pose: false, infer_gs: false, ..opts.clone() };
                 let m = metric.forward(images, None, &metric_opts, None)?;
                 let sky = m.sky.as_ref().context("the metric branch of a nested model must predict sky")?;
-                record(&mut trace, "metric.depth", &m.depth);
-                record(&mut trace, "metric.sky", sky);
+                trace.record("metric.depth", &m.depth);
+                trace.record("metric.sky", sky);
                 let cams = out.cameras.as_mut().context("the any-view branch of a nested model must predict cameras")?;
                 let focals: Vec<(f32, f32)> = cams.iter().map(|(_, k)| (k[(0, 0)] as f32, k[(1, 1)] as f32)).collect();
                 let mut rng = StdRng::seed_from_u64(opts.seed.wrapping_add(1));

@@ -15,6 +15,11 @@ impl LayerNorm {
     pub fn new(vb: VarBuilder, dim: usize, eps: f64) -> Result<Self> {
         Ok(Self { weight: vb.get(dim, "weight")?, bias: vb.get(dim, "bias")?, eps: eps as f32 })
     }
+
+    /// LayerNorm over the channel axis of an NCHW map (the reference permutes to NHWC and back).
+    pub fn forward_channels(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward(&x.permute((0, 2, 3, 1))?)?.permute((0, 3, 1, 2))
+    }
 }
 
 impl Module for LayerNorm {
@@ -154,6 +159,10 @@ mod tests {
             };
             let fast = conv.forward(&x).unwrap();
             let reference = conv.forward_candle(&x).unwrap();
+            let direct = x.conv2d(&conv.weight, pad, stride, 1, 1).unwrap().broadcast_add(&conv.bias.as_ref().unwrap().reshape((1, (), 1, 1)).unwrap()).unwrap();
+            assert_eq!(reference.dims(), direct.dims());
+            let d = (&reference - direct).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(d < 1e-4, "strided conv as a read-out of the stride-1 conv differs by {d}");
             assert_eq!(fast.dims(), reference.dims());
             let diff = (fast - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(diff < 1e-4, "conv k{k} s{stride} p{pad}: max difference {diff}");
@@ -171,7 +180,7 @@ mod tests {
 
     /// Central differences of sum(f(x) * probe) w.r.t. x, against candle's backward.
     fn check_gradient(name: &str, x0: &Tensor, f: impl Fn(&Tensor) -> Tensor) {
-        let probe = Tensor::randn(0f64, 1.0, x0.dims(), &Device::Cpu).unwrap();
+        let probe = Tensor::randn(0f64, 1.0, f(x0).dims(), &Device::Cpu).unwrap();
         let v = Var::from_tensor(x0).unwrap();
         let loss = |t: &Tensor| (f(t) * &probe).unwrap().sum_all().unwrap();
         let g = loss(v.as_tensor()).backward().unwrap().get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
@@ -197,6 +206,15 @@ mod tests {
         };
         check_gradient("layer norm", &Tensor::randn(0f64, 1.0, (3, 16), &dev).unwrap(), |x| ln.forward(x).unwrap());
         check_gradient("softmax", &Tensor::randn(0f64, 1.0, (4, 9), &dev).unwrap(), |x| softmax_last(x).unwrap());
+        // a stride-2 conv on an input whose height and width differ in parity (candle's own backward mis-shapes it)
+        let conv = Conv2d {
+            weight: Tensor::randn(0f64, 1.0, (3, 2, 3, 3), &dev).unwrap(),
+            bias: Some(Tensor::randn(0f64, 1.0, 3, &dev).unwrap()),
+            kernel: 3,
+            stride: 2,
+            padding: 1,
+        };
+        check_gradient("strided conv", &Tensor::randn(0f64, 1.0, (1, 2, 4, 5), &dev).unwrap(), |x| conv.forward(x).unwrap());
         let k = Tensor::randn(0f64, 1.0, (1, 2, 7, 8), &dev).unwrap();
         let v = Tensor::randn(0f64, 1.0, (1, 2, 7, 8), &dev).unwrap();
         check_gradient("attention", &Tensor::randn(0f64, 1.0, (1, 2, 5, 8), &dev).unwrap(), |q| {
@@ -236,7 +254,28 @@ impl Conv2d {
     }
 
     fn forward_candle(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+        let y = if self.stride == self.kernel && self.padding == 0 && self.kernel > 1 {
+            // non-overlapping patches (the ViT patch embedding): one product of the unfolded patches with the
+            // flattened kernel, exact and cheap with a plain matmul backward
+            let (n, c, h, w) = x.dims4()?;
+            let k = self.kernel;
+            let (ho, wo) = (h / k, w / k);
+            let x = x.narrow(2, 0, ho * k)?.narrow(3, 0, wo * k)?;
+            let patches = x.reshape((n, c, ho, k, wo, k))?.permute((0, 2, 4, 1, 3, 5))?.reshape((n * ho * wo, c * k * k))?;
+            let c_out = self.weight.dim(0)?;
+            let y = patches.matmul(&self.weight.reshape((c_out, c * k * k))?.t()?)?;
+            y.reshape((n, ho, wo, c_out))?.permute((0, 3, 1, 2))?
+        } else if self.stride > 1 {
+            // candle 0.11's conv2d backward uses one output padding for both axes, so the input gradient of a
+            // strided conv is mis-shaped when the height and width differ in parity; a stride-1 conv read at every
+            // stride-th row and column is the same function with a correct backward.
+            let full = x.conv2d(&self.weight, self.padding, 1, 1, 1)?;
+            let (_, _, h, w) = full.dims4()?;
+            let every = |n: usize| Tensor::arange_step(0u32, n as u32, self.stride as u32, x.device());
+            full.index_select(&every(h)?, 2)?.index_select(&every(w)?, 3)?
+        } else {
+            x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
+        };
         match &self.bias {
             Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
             None => Ok(y),
@@ -335,7 +374,8 @@ impl Conv2d {
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // The fast paths record no gradient; training keeps candle's differentiable op.
-        let fast = x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !x.track_op() && !self.weight.track_op();
+        let tracked = x.track_op() || self.weight.track_op() || self.bias.as_ref().is_some_and(|b| b.track_op());
+        let fast = x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !tracked;
         match (fast, self.stride) {
             (true, 1) => self.forward_shifted(x),
             (true, _) => self.forward_im2col(x),

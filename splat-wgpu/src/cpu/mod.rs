@@ -23,19 +23,34 @@ pub fn render<T: Real>(g: &GaussiansOf<T>, cam: &CameraOf<T>, o: &RenderOptions)
     Ok(raster::composite(&proj, &bins, cam.width, cam.height, o).0)
 }
 
-/// Forward and backward: the rendered images and the gradients of `sum(grad_out * outputs)`.
-pub fn render_backward<T: Real>(
+/// What a forward keeps so that its backward does not run it again: projections, tile lists, per-pixel state.
+pub struct ForwardState<T> {
+    proj: Vec<Projected<T>>,
+    bins: raster::Bins,
+    pixels: raster::PixelState<T>,
+}
+
+/// Forward pass that also returns the state [`backward`] needs.
+pub fn render_keep<T: Real>(g: &GaussiansOf<T>, cam: &CameraOf<T>, o: &RenderOptions) -> Result<(RenderOutputOf<T>, ForwardState<T>)> {
+    let proj = project_all(g, cam, o)?;
+    let bins = raster::bin(&proj, cam.width, cam.height, o);
+    let (out, pixels) = raster::composite(&proj, &bins, cam.width, cam.height, o);
+    Ok((out, ForwardState { proj, bins, pixels }))
+}
+
+/// Gradients of `sum(grad_out * outputs)` from a kept forward state (same Gaussians, camera and options).
+pub fn backward<T: Real>(
     g: &GaussiansOf<T>,
     cam: &CameraOf<T>,
     o: &RenderOptions,
+    state: &ForwardState<T>,
     grad_out: &OutputGradsOf<T>,
-) -> Result<(RenderOutputOf<T>, GradientsOf<T>)> {
-    let proj = project_all(g, cam, o)?;
+) -> Result<GradientsOf<T>> {
     grad_out.validate((cam.width * cam.height) as usize)?;
-    let bins = raster::bin(&proj, cam.width, cam.height, o);
-    let (out, st) = raster::composite(&proj, &bins, cam.width, cam.height, o);
+    anyhow::ensure!(state.proj.len() == g.len(), "backward: the forward state holds {} Gaussians, got {}", state.proj.len(), g.len());
+    let proj = &state.proj;
     let mut gp = vec![ProjectedGrad::default(); g.len()];
-    raster::composite_vjp(&proj, &bins, &st, cam.width, cam.height, o, grad_out, &mut gp);
+    raster::composite_vjp(proj, &state.bins, &state.pixels, cam.width, cam.height, o, grad_out, &mut gp);
     let c = CamConsts::new(cam, o);
     let k = g.num_sh();
     let mut grads = GradientsOf::zeros(g.len(), k);
@@ -65,5 +80,17 @@ pub fn render_backward<T: Real>(
         }
         grads.w2c[a][3] = cg.t[a];
     }
+    Ok(grads)
+}
+
+/// Forward and backward: the rendered images and the gradients of `sum(grad_out * outputs)`.
+pub fn render_backward<T: Real>(
+    g: &GaussiansOf<T>,
+    cam: &CameraOf<T>,
+    o: &RenderOptions,
+    grad_out: &OutputGradsOf<T>,
+) -> Result<(RenderOutputOf<T>, GradientsOf<T>)> {
+    let (out, state) = render_keep(g, cam, o)?;
+    let grads = backward(g, cam, o, &state, grad_out)?;
     Ok((out, grads))
 }

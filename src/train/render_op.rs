@@ -1,0 +1,315 @@
+//! The differentiable rendering op: splat-wgpu's forward and backward as a candle `CustomOp2`, so a loss on
+//! rendered pixels back-propagates with `loss.backward()` into the Gaussians and the cameras.
+//!
+//! Inputs: the Gaussians packed as `[N, 11 + 3K]` (mean 3, quaternion wxyz 4, linear scale 3, activated opacity 1,
+//! SH [K, 3] coefficient-major) and the cameras' world-to-camera matrices `[V, 3, 4]`. Intrinsics and the image size
+//! are plain numbers of the op (no gradient is computed for them, so they are not tensor inputs that could silently
+//! lose one). Output `[V, H, W, 5]`: RGB, alpha and the alpha-weighted depth `Σ zᵢαᵢTᵢ`.
+//!
+//! Backends: the CPU reference in f64 (the oracle; keeps its forward state, so the backward never re-runs the
+//! forward) or f32, and the wgpu renderer (its backward re-runs the forward on the device: splat-wgpu has no
+//! retained-state API yet). splat-wgpu knows nothing of candle: this file is the whole bridge.
+
+use std::sync::{Arc, Mutex};
+
+use anyhow::{ensure, Result};
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
+use rayon::prelude::*;
+use splat_wgpu::cpu::ForwardState;
+use splat_wgpu::{CameraOf, GaussiansOf, OutputGradsOf, Real, RenderOptions, Renderer};
+
+/// Output channels per pixel: r, g, b, alpha, alpha-weighted depth.
+pub const RENDER_CHANNELS: usize = 5;
+
+/// Where the rasterizer runs.
+#[derive(Clone)]
+pub enum RasterBackend {
+    /// splat-wgpu's CPU reference in f64 whatever the tensors' dtype (the gradient oracle).
+    CpuF64,
+    /// The CPU reference in f32 (mirrors the GPU's decisions).
+    CpuF32,
+    /// The wgpu renderer (f32), shared across steps: pipelines are built once.
+    Gpu(Arc<Renderer>),
+}
+
+impl std::fmt::Debug for RasterBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RasterBackend::CpuF64 => write!(f, "cpu-f64"),
+            RasterBackend::CpuF32 => write!(f, "cpu-f32"),
+            RasterBackend::Gpu(r) => write!(f, "gpu ({})", r.adapter_name()),
+        }
+    }
+}
+
+/// Pinhole intrinsics of one view in pixels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+/// A rasterizer bound to an image size and rendering rules.
+#[derive(Clone, Debug)]
+pub struct SplatRenderer {
+    pub backend: RasterBackend,
+    pub options: RenderOptions,
+    pub width: usize,
+    pub height: usize,
+}
+
+/// Width of one packed Gaussian row for `k` SH coefficients.
+pub fn packed_width(k: usize) -> usize {
+    11 + 3 * k
+}
+
+/// Packs Gaussians given as `means` [N, 3], `quats_wxyz` [N, 4], `scales` [N, 3], `opacities` [N],
+/// `sh` [N, K, 3] into the op's `[N, 11 + 3K]` (differentiable: a concatenation).
+pub fn pack_gaussians(means: &Tensor, quats_wxyz: &Tensor, scales: &Tensor, opacities: &Tensor, sh: &Tensor) -> Result<Tensor> {
+    let n = means.dim(0)?;
+    let k = sh.dim(1)?;
+    ensure!(sh.dims() == [n, k, 3], "SH must be [N, K, 3], got {:?}", sh.dims());
+    ensure!(quats_wxyz.dims() == [n, 4] && scales.dims() == [n, 3] && opacities.dims() == [n], "Gaussian attribute shapes disagree");
+    Ok(Tensor::cat(&[means, quats_wxyz, scales, &opacities.unsqueeze(1)?, &sh.reshape((n, 3 * k))?], 1)?)
+}
+
+impl SplatRenderer {
+    /// Renders the packed Gaussians `[N, 11 + 3K]` from every camera (`w2c` [V, 3, 4], one `Intrinsics` each):
+    /// `[V, H, W, 5]`, differentiable in both tensor inputs.
+    pub fn render(&self, gaussians: &Tensor, w2c: &Tensor, intrinsics: &[Intrinsics]) -> Result<Tensor> {
+        let (_, width) = gaussians.dims2()?;
+        ensure!(width >= 11 && (width - 11) % 3 == 0, "packed Gaussians have {width} columns, expected 11 + 3K");
+        let k = (width - 11) / 3;
+        let sh_degree = match k {
+            1 => 0,
+            4 => 1,
+            9 => 2,
+            16 => 3,
+            _ => anyhow::bail!("{k} SH coefficients per colour is no SH degree in 0..=3"),
+        };
+        let v = w2c.dim(0)?;
+        ensure!(w2c.dims() == [v, 3, 4], "w2c must be [V, 3, 4], got {:?}", w2c.dims());
+        ensure!(intrinsics.len() == v, "{} intrinsics for {v} cameras", intrinsics.len());
+        ensure!(gaussians.dtype() == w2c.dtype(), "Gaussians ({:?}) and cameras ({:?}) differ in dtype", gaussians.dtype(), w2c.dtype());
+        ensure!(self.width > 0 && self.height > 0, "empty render size");
+        self.options.validate()?;
+        let op = RenderOp { cfg: self.clone(), intrinsics: intrinsics.to_vec(), sh_degree, state: Mutex::new(None) };
+        Ok(gaussians.contiguous()?.apply_op2_arc(&w2c.contiguous()?, Arc::new(Box::new(op)))?)
+    }
+}
+
+/// Forward state kept between the op's forward and backward.
+enum Kept {
+    F64(Vec<ForwardState<f64>>),
+    F32(Vec<ForwardState<f32>>),
+    /// The GPU keeps nothing on the host; its backward re-renders.
+    Gpu,
+}
+
+struct RenderOp {
+    cfg: SplatRenderer,
+    intrinsics: Vec<Intrinsics>,
+    sh_degree: u32,
+    state: Mutex<Option<Kept>>,
+}
+
+fn host_f64(storage: &CpuStorage, layout: &Layout) -> candle_core::Result<Vec<f64>> {
+    let (a, b) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("render op: non-contiguous input".into()))?;
+    Ok(match storage {
+        CpuStorage::F64(d) => d[a..b].to_vec(),
+        CpuStorage::F32(d) => d[a..b].iter().map(|&x| x as f64).collect(),
+        _ => candle_core::bail!("render op: f32 or f64 inputs only"),
+    })
+}
+
+fn unpack<T: Real>(p: &[f64], sh_degree: u32) -> GaussiansOf<T> {
+    let k = splat_wgpu::sh_coeffs(sh_degree);
+    let width = packed_width(k);
+    let c = T::from_f64;
+    let rows = p.chunks_exact(width);
+    GaussiansOf {
+        means: rows.clone().map(|r| [c(r[0]), c(r[1]), c(r[2])]).collect(),
+        quats_wxyz: rows.clone().map(|r| [c(r[3]), c(r[4]), c(r[5]), c(r[6])]).collect(),
+        scales: rows.clone().map(|r| [c(r[7]), c(r[8]), c(r[9])]).collect(),
+        opacities: rows.clone().map(|r| c(r[10])).collect(),
+        sh: rows.flat_map(|r| (0..k).map(move |j| [c(r[11 + 3 * j]), c(r[12 + 3 * j]), c(r[13 + 3 * j])])).collect(),
+        sh_degree,
+    }
+}
+
+impl RenderOp {
+    fn camera<T: Real>(&self, w2c: &[f64], view: usize) -> CameraOf<T> {
+        let m = &w2c[view * 12..(view + 1) * 12];
+        let c = T::from_f64;
+        let mut rows = [[T::zero(); 4]; 4];
+        for r in 0..3 {
+            for col in 0..4 {
+                rows[r][col] = c(m[r * 4 + col]);
+            }
+        }
+        rows[3][3] = T::one();
+        let k = self.intrinsics[view];
+        CameraOf { w2c: rows, fx: c(k.fx), fy: c(k.fy), cx: c(k.cx), cy: c(k.cy), width: self.cfg.width as u32, height: self.cfg.height as u32 }
+    }
+
+    fn views(&self) -> usize {
+        self.intrinsics.len()
+    }
+
+    /// Forward of every view on the CPU reference in precision T.
+    fn cpu_forward<T: Real + Send + Sync>(&self, g: &GaussiansOf<T>, w2c: &[f64]) -> anyhow::Result<(Vec<f64>, Vec<ForwardState<T>>)> {
+        let per_view: Vec<_> = (0..self.views())
+            .into_par_iter()
+            .map(|v| splat_wgpu::cpu::render_keep(g, &self.camera::<T>(w2c, v), &self.cfg.options))
+            .collect::<anyhow::Result<_>>()?;
+        let mut out = Vec::with_capacity(self.views() * self.cfg.width * self.cfg.height * RENDER_CHANNELS);
+        let mut states = Vec::with_capacity(per_view.len());
+        for (img, st) in per_view {
+            write_pixels(&mut out, &img);
+            states.push(st);
+        }
+        Ok((out, states))
+    }
+}
+
+impl RenderOp {
+    /// Backward of every view from its kept CPU state, accumulated into the packed gradients.
+    fn cpu_backward<T: Real + Send + Sync>(
+        &self,
+        states: &[ForwardState<T>],
+        packed: &[f64],
+        cams: &[f64],
+        g_out: &[f64],
+        g_packed: &mut [f64],
+        g_cam: &mut [f64],
+    ) -> candle_core::Result<()> {
+        let g = unpack::<T>(packed, self.sh_degree);
+        let npix = self.cfg.width * self.cfg.height;
+        let per_view: Vec<_> = states
+            .par_iter()
+            .enumerate()
+            .map(|(v, st)| splat_wgpu::cpu::backward(&g, &self.camera(cams, v), &self.cfg.options, st, &grads_of_view(g_out, v, npix)))
+            .collect::<anyhow::Result<_>>()
+            .map_err(msg)?;
+        for (v, gr) in per_view.iter().enumerate() {
+            accumulate(g_packed, &mut g_cam[v * 12..(v + 1) * 12], gr, splat_wgpu::sh_coeffs(self.sh_degree));
+        }
+        Ok(())
+    }
+}
+
+fn write_pixels<T: Real>(out: &mut Vec<f64>, img: &splat_wgpu::RenderOutputOf<T>) {
+    for i in 0..img.rgb.len() {
+        out.extend(img.rgb[i].map(|x| x.to_f64()));
+        out.push(img.alpha[i].to_f64());
+        out.push(img.depth[i].to_f64());
+    }
+}
+
+fn grads_of_view<T: Real>(g: &[f64], view: usize, npix: usize) -> OutputGradsOf<T> {
+    let c = T::from_f64;
+    let px = &g[view * npix * RENDER_CHANNELS..(view + 1) * npix * RENDER_CHANNELS];
+    let p = px.chunks_exact(RENDER_CHANNELS);
+    OutputGradsOf { rgb: p.clone().map(|q| [c(q[0]), c(q[1]), c(q[2])]).collect(), alpha: p.clone().map(|q| c(q[3])).collect(), depth: p.map(|q| c(q[4])).collect() }
+}
+
+/// Adds one view's Gaussian gradients into the packed layout and its w2c gradient into `cam`.
+fn accumulate<T: Real>(packed: &mut [f64], cam: &mut [f64], gr: &splat_wgpu::GradientsOf<T>, k: usize) {
+    let width = packed_width(k);
+    for (i, row) in packed.chunks_exact_mut(width).enumerate() {
+        let f = |x: T| x.to_f64();
+        for a in 0..3 {
+            row[a] += f(gr.means[i][a]);
+            row[7 + a] += f(gr.scales[i][a]);
+        }
+        for a in 0..4 {
+            row[3 + a] += f(gr.quats_wxyz[i][a]);
+        }
+        row[10] += f(gr.opacities[i]);
+        for j in 0..k {
+            for ch in 0..3 {
+                row[11 + 3 * j + ch] += f(gr.sh[i * k + j][ch]);
+            }
+        }
+    }
+    for r in 0..3 {
+        for c in 0..4 {
+            cam[r * 4 + c] += gr.w2c[r][c].to_f64();
+        }
+    }
+}
+
+fn to_storage(v: Vec<f64>, dtype: DType) -> CpuStorage {
+    match dtype {
+        DType::F64 => CpuStorage::F64(v),
+        _ => CpuStorage::F32(v.into_iter().map(|x| x as f32).collect()),
+    }
+}
+
+fn msg(e: anyhow::Error) -> candle_core::Error {
+    candle_core::Error::Msg(format!("render op: {e:#}"))
+}
+
+impl CustomOp2 for RenderOp {
+    fn name(&self) -> &'static str {
+        "splat-render"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let packed = host_f64(s1, l1)?;
+        let w2c = host_f64(s2, l2)?;
+        let (out, kept) = match &self.cfg.backend {
+            RasterBackend::CpuF64 => {
+                let (o, st) = self.cpu_forward(&unpack::<f64>(&packed, self.sh_degree), &w2c).map_err(msg)?;
+                (o, Kept::F64(st))
+            }
+            RasterBackend::CpuF32 => {
+                let (o, st) = self.cpu_forward(&unpack::<f32>(&packed, self.sh_degree), &w2c).map_err(msg)?;
+                (o, Kept::F32(st))
+            }
+            RasterBackend::Gpu(r) => {
+                let g = unpack::<f32>(&packed, self.sh_degree);
+                let mut out = Vec::new();
+                for v in 0..self.views() {
+                    write_pixels(&mut out, &r.render(&g, &self.camera::<f32>(&w2c, v), &self.cfg.options).map_err(msg)?);
+                }
+                (out, Kept::Gpu)
+            }
+        };
+        *self.state.lock().unwrap() = Some(kept);
+        let shape = Shape::from((self.views(), self.cfg.height, self.cfg.width, RENDER_CHANNELS));
+        Ok((to_storage(out, s1.dtype()), shape))
+    }
+
+    fn bwd(&self, gaussians: &Tensor, w2c: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let packed = gaussians.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+        let cams = w2c.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+        let g_out = grad_res.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+        let k = splat_wgpu::sh_coeffs(self.sh_degree);
+        let npix = self.cfg.width * self.cfg.height;
+        let o = &self.cfg.options;
+        let kept = self.state.lock().unwrap().take().ok_or_else(|| candle_core::Error::Msg("render op: backward without forward state".into()))?;
+        let mut g_packed = vec![0f64; packed.len()];
+        let mut g_cam = vec![0f64; cams.len()];
+        match kept {
+            Kept::F64(states) => self.cpu_backward(&states, &packed, &cams, &g_out, &mut g_packed, &mut g_cam)?,
+            Kept::F32(states) => self.cpu_backward(&states, &packed, &cams, &g_out, &mut g_packed, &mut g_cam)?,
+            Kept::Gpu => {
+                let RasterBackend::Gpu(r) = &self.cfg.backend else { unreachable!("GPU state from a CPU backend") };
+                let g = unpack::<f32>(&packed, self.sh_degree);
+                for v in 0..self.views() {
+                    let (_, gr) = r.render_backward(&g, &self.camera(&cams, v), o, &grads_of_view(&g_out, v, npix)).map_err(msg)?;
+                    accumulate(&mut g_packed, &mut g_cam[v * 12..(v + 1) * 12], &gr, k);
+                }
+            }
+        }
+        let dt = gaussians.dtype();
+        let dev = gaussians.device();
+        let gg = Tensor::from_vec(g_packed, gaussians.dims(), dev)?.to_dtype(dt)?;
+        let gc = Tensor::from_vec(g_cam, w2c.dims(), dev)?.to_dtype(dt)?;
+        Ok((Some(gg), Some(gc)))
+    }
+}

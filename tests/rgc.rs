@@ -1,0 +1,116 @@
+//! RGC checkpoints: made from a DA3 checkpoint (a fresh Gaussian head whose neck is copied from the depth head, or
+//! DA3-GIANT's own head), loaded strictly as normal model folders, and exported by `reconstruct --export gs_ply`.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::{DType, Device, Tensor};
+use nodrift3r::model::lifting::{lift, upsample_rays};
+use nodrift3r::model::net::{Da3Model, NetOptions};
+use nodrift3r::model::ref_view::RefViewStrategy;
+use nodrift3r::model::rgc_init::init_checkpoint;
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("nodrift3r-rgc-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn images(views: usize, h: usize, w: usize) -> Tensor {
+    Tensor::randn(0f32, 1.0, (views, 3, h, w), &Device::Cpu).unwrap()
+}
+
+fn opts() -> NetOptions {
+    NetOptions { infer_gs: true, strategy: RefViewStrategy::First, ..Default::default() }
+}
+
+/// Means of an RGC output recomputed from its own ray map and depth: `o + D·d` on the depth grid.
+fn check_lifted(model: &Da3Model, views: usize, h: usize, w: usize) {
+    let out = model.forward(&images(views, h, w), None, &opts(), None).unwrap();
+    let g = out.gaussians.expect("RGC models export Gaussians");
+    assert_eq!(g.means.dims(), &[1, views * h * w, 3]);
+    let expected = lift(&upsample_rays(out.ray.as_ref().unwrap(), h, w).unwrap(), &out.depth).unwrap();
+    let d = (g.means.reshape((views, h, w, 3)).unwrap() - expected).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
+    let q = g.rotations.sqr().unwrap().sum(2).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(q.iter().all(|n| (n - 1.0).abs() < 1e-5), "rotations must be unit quaternions");
+    let o = g.opacities.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(o.iter().all(|a| *a > 0.0 && *a < 1.0));
+    let s = g.scales.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(s.iter().all(|v| v.is_finite() && *v > 0.0));
+}
+
+#[test]
+fn a_fresh_gaussian_head_copies_the_depth_neck_and_loads_strictly() {
+    let out = temp_dir("fresh");
+    let init = init_checkpoint(common::fixture_dir("da3/swiglu").to_str().unwrap(), &out, 1, 7).unwrap();
+    assert!(init.rgc.colour_residual && init.rgc.sh_degree == 1 && init.rgc.skip_channels == 0);
+    for needle in ["projects.0.weight", "resize_layers.0.weight", "scratch.layer4_rn.weight", "scratch.refinenet1.out_conv.weight", "scratch.output_conv1.weight", "scratch.output_conv2.0.weight"] {
+        assert!(init.copied.iter().any(|k| k.ends_with(needle)), "{needle} should be copied from the depth head");
+    }
+    for needle in ["images_merger.0.weight", "images_merger.4.bias", "scratch.output_conv2.2.weight", "scratch.output_conv2.2.bias"] {
+        assert!(init.initialised.iter().any(|k| k.ends_with(needle)), "{needle} should be new");
+    }
+    // the copy is a real copy of the depth head's tensor
+    let st = candle_core::safetensors::load(out.join("model.safetensors"), &Device::Cpu).unwrap();
+    let a = st["model.gs_head.projects.1.weight"].to_dtype(DType::F32).unwrap();
+    let b = st["model.head.projects.1.weight"].to_dtype(DType::F32).unwrap();
+    assert_eq!(a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    let bias = st["model.gs_head.scratch.output_conv2.2.bias"].to_vec1::<f32>().unwrap();
+    assert_eq!(bias.len(), 3 + 4 + 3 * 4 + 1);
+    assert_eq!(*bias.last().unwrap(), 2.0);
+    let model = Da3Model::load(out.to_str().unwrap(), &Device::Cpu).unwrap();
+    assert!(model.main_net().config().rgc.is_some());
+    check_lifted(&model, 2, 28, 42);
+    assert!(init_checkpoint(out.to_str().unwrap(), &temp_dir("twice"), 1, 7).is_err(), "an RGC model cannot be converted again");
+}
+
+#[test]
+fn da3_giant_style_heads_are_read_as_rgc_channels() {
+    let out = temp_dir("giant");
+    let init = init_checkpoint(common::fixture_dir("da3/anyview").to_str().unwrap(), &out, 0, 1).unwrap();
+    assert_eq!((init.rgc.sh_degree, init.rgc.skip_channels, init.rgc.colour_residual), (2, 2, false));
+    assert!(init.copied.is_empty() && init.initialised.is_empty(), "the giant head is kept as it is");
+    let model = Da3Model::load(out.to_str().unwrap(), &Device::Cpu).unwrap();
+    check_lifted(&model, 3, 28, 28);
+}
+
+fn reconstruct(model: &Path, out: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_nodrift3r"))
+        .args(["reconstruct"])
+        .arg(common::fixture_dir("examples"))
+        .arg("--model")
+        .arg(model)
+        .arg("-o")
+        .arg(out)
+        .args(["--export", "gs_ply,cameras", "--process-res", "56"])
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn reconstruct_exports_rgc_gaussians() {
+    let model = temp_dir("cli-model");
+    init_checkpoint(common::fixture_dir("da3/swiglu").to_str().unwrap(), &model, 0, 3).unwrap();
+    let out = temp_dir("cli-out");
+    let o = reconstruct(&model, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let splats = splat_wgpu::ply::read_ply(&out.join("gaussians.ply")).unwrap();
+    assert!(!splats.is_empty());
+    for q in &splats.quats_wxyz {
+        let n = q.iter().map(|v| v * v).sum::<f32>();
+        assert!((n - 1.0).abs() < 1e-4);
+    }
+    // a broken rgc block is named
+    let cfg = model.join("config.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cfg).unwrap()).unwrap();
+    v["rgc"]["sh_degree"] = serde_json::json!(7);
+    std::fs::write(&cfg, v.to_string()).unwrap();
+    let o = reconstruct(&model, &temp_dir("cli-bad"));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("sh_degree") && err.contains("config.json"), "{err}");
+}

@@ -1,0 +1,209 @@
+//! The acceptance test of the differentiable path: a tiny RGC model in f64 on the CPU, the rasterizer's f64 reference
+//! inside the render op, and the paper's whole objective (MSE + LPIPS of the rendered context views, Huber on the
+//! pose encoding, ray-map MSE). Its gradient with respect to sampled weights of every module equals central finite
+//! differences; every trainable parameter receives a gradient unless it is structurally unused; and the f32 model
+//! with its fast paths agrees with f64.
+
+mod common;
+
+use candle_core::{DType, Device, Tensor};
+use nodrift3r::model::lifting::{camera_tensors, rays_from_cameras};
+use nodrift3r::model::net::Da3Model;
+use nodrift3r::model::rgc_init::init_checkpoint;
+use nodrift3r::train::losses::LossWeights;
+use nodrift3r::train::objective::{Clip, Objective, RenderIntrinsics};
+use nodrift3r::train::render_op::{Intrinsics, RasterBackend, SplatRenderer};
+use nodrift3r::train::lpips::{Lpips, Net};
+use nodrift3r::weights::{RandomWeights, StrictLoader, TrainableVars};
+use splat_wgpu::RenderOptions;
+
+const H: usize = 28;
+const W: usize = 42;
+const VIEWS: usize = 2;
+
+struct Setup {
+    model: Da3Model,
+    vars: TrainableVars,
+    images: Tensor,
+    target_rgb: Tensor,
+    gt_pose: Tensor,
+    gt_rays: Tensor,
+}
+
+/// Ground truth: two photos of the bundled examples, cameras 0.1 apart with f = 40 px.
+fn setup(dtype: DType) -> Setup {
+    let dir = std::env::temp_dir().join(format!("nodrift3r-rgc-grad-{}-{dtype:?}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    init_checkpoint(common::fixture_dir("da3/swiglu").to_str().unwrap(), &dir, 1, 11).unwrap();
+    let cfg = nodrift3r::config::ModelConfig::from_file(&dir.join("config.json")).unwrap();
+    let (loader, vars) = StrictLoader::trainable(&dir.join("model.safetensors"), dtype, &Device::Cpu).unwrap();
+    let model = Da3Model::new(loader.vb.clone(), &cfg).unwrap();
+    loader.finish().unwrap();
+
+    let mut rgb = Vec::new();
+    for i in 0..VIEWS {
+        let img = image::open(common::fixture_dir(&format!("examples/view_{i}.jpg"))).unwrap().to_rgb8();
+        let img = image::imageops::resize(&img, W as u32, H as u32, image::imageops::FilterType::Triangle);
+        for c in 0..3 {
+            rgb.extend(img.pixels().map(|p| p[c] as f64 / 255.0));
+        }
+    }
+    let rgb = Tensor::from_vec(rgb, (VIEWS, 3, H, W), &Device::Cpu).unwrap();
+    let mean = Tensor::new(&[0.485f64, 0.456, 0.406], &Device::Cpu).unwrap().reshape((1, 3, 1, 1)).unwrap();
+    let std = Tensor::new(&[0.229f64, 0.224, 0.225], &Device::Cpu).unwrap().reshape((1, 3, 1, 1)).unwrap();
+    let images = rgb.broadcast_sub(&mean).unwrap().broadcast_div(&std).unwrap().to_dtype(dtype).unwrap();
+
+    let k = nalgebra::Matrix3::new(40.0, 0.0, W as f64 / 2.0, 0.0, 40.0, H as f64 / 2.0, 0.0, 0.0, 1.0);
+    let mut second = nalgebra::Matrix3x4::identity();
+    second[(0, 3)] = -0.1;
+    let cams = [(nalgebra::Matrix3x4::identity(), k), (second, k)];
+    let enc: Vec<f64> = cams.iter().flat_map(|(e, k)| nodrift3r::geometry::extri_intri_to_pose_encoding(e, k, H, W)).collect();
+    let gt_pose = Tensor::from_vec(enc, (VIEWS, 9), &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
+    let (e, kt) = camera_tensors(&cams, dtype, &Device::Cpu).unwrap();
+    let (rh, rw) = (8 * H / 14, 8 * W / 14);
+    let gt_rays = rays_from_cameras(&e, &kt, rh, rw, H, W).unwrap();
+    Setup { model, vars, images, target_rgb: rgb.permute((0, 2, 3, 1)).unwrap().to_dtype(dtype).unwrap(), gt_pose, gt_rays }
+}
+
+/// The paper's objective (MSE + LPIPS of the context views rendered from the predicted cameras, Huber on the
+/// pose encoding, ray-map MSE), evaluated by the library's `Objective`.
+fn objective(s: &Setup, backend: RasterBackend, intrinsics: &RenderIntrinsics) -> (Tensor, Vec<Intrinsics>) {
+    let objective = Objective {
+        weights: LossWeights::default(),
+        renderer: SplatRenderer { backend, options: RenderOptions::default(), width: W, height: H },
+        lpips: Some(lpips(s.images.dtype())),
+    };
+    let clip = Clip { images: &s.images, target_rgb: &s.target_rgb, gt_pose: Some(&s.gt_pose), gt_rays: Some(&s.gt_rays) };
+    let terms = objective.evaluate(&s.model, &clip, intrinsics).unwrap();
+    assert!(terms.lpips.is_some() && terms.cam.is_some() && terms.ray.is_some(), "every term takes part");
+    (terms.total, terms.intrinsics)
+}
+
+/// LPIPS-VGG with seeded random weights: the test checks the gradient path, not the metric's values (those are
+/// checked against the `lpips` package in tests/lpips.rs).
+fn lpips(dtype: DType) -> Lpips {
+    let vb = candle_nn::VarBuilder::from_backend(Box::new(RandomWeights::new(5, 0.05)), dtype, Device::Cpu);
+    Lpips::new(Net::Vgg, vb).unwrap()
+}
+
+fn scalar(t: &Tensor) -> f64 {
+    t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+}
+
+/// Parameters the objective cannot reach, with the reason.
+fn structurally_unused(name: &str) -> Option<&'static str> {
+    if name.starts_with("model.cam_enc.") {
+        return Some("the camera encoder only runs when known cameras condition the model");
+    }
+    for level in 0..3 {
+        if name.contains(&format!("output_conv1_aux.{level}.")) || name.contains(&format!("output_conv2_aux.{level}.0.")) || name.contains(&format!("output_conv2_aux.{level}.5.")) {
+            return Some("DualDPT reads its ray map from the finest aux level only (levels 0-2 are loaded, never used)");
+        }
+    }
+    None
+}
+
+/// One sampled tensor per module the issue names.
+const SAMPLED: &[(&str, &str)] = &[
+    ("patch embedding", "model.backbone.pretrained.patch_embed.proj.weight"),
+    ("position embedding", "model.backbone.pretrained.pos_embed"),
+    ("local block", "model.backbone.pretrained.blocks.0.attn.qkv.weight"),
+    ("global block", "model.backbone.pretrained.blocks.3.attn.qkv.weight"),
+    ("global block FFN", "model.backbone.pretrained.blocks.3.mlp.w12.weight"),
+    ("camera token", "model.backbone.pretrained.camera_token"),
+    ("DPT neck", "model.head.projects.0.weight"),
+    ("DPT fusion", "model.head.scratch.refinenet2.resConfUnit1.conv1.weight"),
+    ("depth head", "model.head.scratch.output_conv2.2.weight"),
+    ("ray head", "model.head.scratch.output_conv2_aux.3.5.weight"),
+    ("ray head shared LayerNorm", "model.head.scratch.output_conv2_aux.0.2.weight"),
+    ("Gaussian head neck", "model.gs_head.projects.2.weight"),
+    ("Gaussian head output", "model.gs_head.scratch.output_conv2.2.weight"),
+    ("Gaussian head image merger", "model.gs_head.images_merger.0.weight"),
+    ("camera decoder", "model.cam_dec.backbone.0.weight"),
+    ("camera decoder rotation", "model.cam_dec.fc_qvec.weight"),
+];
+
+#[test]
+fn end_to_end_gradients_equal_finite_differences() {
+    let s = setup(DType::F64);
+    let (loss, intrinsics) = objective(&s, RasterBackend::CpuF64, &RenderIntrinsics::Predicted);
+    let grads = loss.backward().unwrap();
+    // the step differentiates with the intrinsics as constants (the rasterizer has no intrinsics gradient), so the
+    // finite differences hold them at this step's values
+    let fixed = RenderIntrinsics::Fixed(intrinsics);
+
+    // every parameter receives a gradient, or is listed with the reason it cannot
+    let mut silent = Vec::new();
+    for (name, var) in s.vars.named() {
+        let g = grads.get(var.as_tensor()).map(|g| g.abs().unwrap().max_all().unwrap()).map(|m| scalar(&m));
+        match (g, structurally_unused(&name)) {
+            (Some(m), None) if m > 0.0 => {}
+            (None | Some(_), Some(_)) => {}
+            _ => silent.push(name),
+        }
+    }
+    assert!(silent.is_empty(), "parameters that receive no gradient: {silent:?}");
+
+    // Central differences in f64. Two things bound their agreement with the analytic gradient: rounding (about
+    // 1e-16·|L|/ε) and kinks (a ReLU or a rasterizer decision flipping inside [−ε, ε] averages two slopes). The
+    // bound is 1e-4 relative plus a rounding floor of 1e-9·|L|; an element that misses it at ε = 1e-6 is retried
+    // at ε = 1e-7, where a kink is ten times less likely to fall inside the interval.
+    let l0 = scalar(&loss).abs().max(1.0);
+    let mut report = Vec::new();
+    for (module, name) in SAMPLED {
+        let var = s.vars.get(name).unwrap_or_else(|| panic!("no parameter {name}"));
+        let g = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let gmax = g.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let largest = (0..g.len()).max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs())).unwrap();
+        let original = var.as_tensor().copy().unwrap();
+        let flat = original.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        for idx in [largest, g.len() / 2] {
+            let at = |d: f64| {
+                let mut v = flat.clone();
+                v[idx] += d;
+                var.set(&Tensor::from_vec(v, original.dims(), &Device::Cpu).unwrap()).unwrap();
+                scalar(&objective(&s, RasterBackend::CpuF64, &fixed).0)
+            };
+            let mut verdict = "FAIL";
+            let mut line = String::new();
+            for eps in [1e-6, 1e-7] {
+                let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+                let bound = 1e-4 * (fd.abs() + 1e-2 * gmax) + 1e-9 * l0;
+                let err = (g[idx] - fd).abs();
+                line = format!("{module} ({name}) [{idx}] ε {eps:.0e}: analytic {:.6e} fd {fd:.6e} |diff| {err:.1e} bound {bound:.1e}", g[idx]);
+                if err <= bound {
+                    verdict = "ok";
+                    break;
+                }
+            }
+            var.set(&original).unwrap();
+            report.push(format!("{verdict} {line}"));
+        }
+    }
+    eprintln!("{}", report.join("\n"));
+    assert!(report.iter().all(|r| r.starts_with("ok")), "gradients differ from finite differences:\n{}", report.join("\n"));
+}
+
+#[test]
+fn f32_fast_paths_agree_with_f64_gradients() {
+    let s64 = setup(DType::F64);
+    let s32 = setup(DType::F32);
+    let g64 = objective(&s64, RasterBackend::CpuF64, &RenderIntrinsics::Predicted).0.backward().unwrap();
+    let g32 = objective(&s32, RasterBackend::CpuF32, &RenderIntrinsics::Predicted).0.backward().unwrap();
+    let mut worst = (0f64, String::new());
+    for (name, v64) in s64.vars.named() {
+        let Some(a) = g64.get(v64.as_tensor()) else { continue };
+        let b = g32.get(s32.vars.get(&name).unwrap().as_tensor()).unwrap_or_else(|| panic!("{name}: f32 lost the gradient"));
+        let (a, b) = (a.flatten_all().unwrap().to_vec1::<f64>().unwrap(), b.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap());
+        let norm = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if norm == 0.0 {
+            continue;
+        }
+        let diff = a.iter().zip(&b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt() / norm;
+        if diff > worst.0 {
+            worst = (diff, name);
+        }
+    }
+    eprintln!("worst f32-vs-f64 gradient difference: {:.2e} ({})", worst.0, worst.1);
+    assert!(worst.0 <= 1e-3, "f32 gradients differ from f64 by {:.2e} in {}", worst.0, worst.1);
+}

@@ -207,3 +207,26 @@ fn f32_fast_paths_agree_with_f64_gradients() {
     eprintln!("worst f32-vs-f64 gradient difference: {:.2e} ({})", worst.0, worst.1);
     assert!(worst.0 <= 1e-3, "f32 gradients differ from f64 by {:.2e} in {}", worst.0, worst.1);
 }
+
+/// The evaluation mode: a network built from the detached trainable tensors records no graph, takes the fast
+/// paths, and computes what the trainable one computes.
+#[test]
+fn evaluation_mode_builds_no_graph_and_agrees() {
+    let s = setup(DType::F32);
+    let cfg = nodrift3r::config::ModelConfig::Single(s.model.main_net().config().clone());
+    let eval = Da3Model::new(s.vars.detached_var_builder(DType::F32, &Device::Cpu), &cfg).unwrap();
+    let opts = nodrift3r::model::net::NetOptions { infer_gs: true, ..Default::default() };
+    let train_out = s.model.forward(&s.images, None, &opts, None).unwrap();
+    let eval_out = eval.forward(&s.images, None, &opts, None).unwrap();
+    assert!(train_out.depth.track_op(), "the trainable model records its graph");
+    for (name, a, b) in [
+        ("depth", &train_out.depth, &eval_out.depth),
+        ("ray", train_out.ray.as_ref().unwrap(), eval_out.ray.as_ref().unwrap()),
+        ("means", &train_out.gaussians.as_ref().unwrap().means, &eval_out.gaussians.as_ref().unwrap().means),
+        ("pose", train_out.pose_enc.as_ref().unwrap(), eval_out.pose_enc.as_ref().unwrap()),
+    ] {
+        assert!(!b.track_op(), "{name}: the evaluation model must not record a graph");
+        let e = common::rel_err(b, a);
+        assert!(e < 1e-4, "{name}: evaluation and training forwards differ by {e:.2e}");
+    }
+}

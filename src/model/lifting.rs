@@ -177,3 +177,36 @@ mod tests {
         assert!(upsample_rays(&ray, 8, 8).is_err());
     }
 }
+
+#[cfg(test)]
+mod gradient_tests {
+    use super::*;
+    use candle_core::Var;
+
+    /// `rays_from_cameras` is differentiable in w2c and K (the targets of the ray loss can carry camera gradients).
+    #[test]
+    fn rays_from_cameras_gradient_matches_finite_differences() {
+        let dev = Device::Cpu;
+        let e = Tensor::new(&[[[0.99f64, -0.1, 0.05, 0.3], [0.1, 0.99, 0.02, -0.2], [-0.05, 0.0, 1.0, 0.5]]], &dev).unwrap();
+        let k = Tensor::new(&[[[50f64, 0.0, 20.0], [0.0, 48.0, 15.0], [0.0, 0.0, 1.0]]], &dev).unwrap();
+        let probe = Tensor::randn(0f64, 1.0, (1, 5, 6, 6), &dev).unwrap();
+        let loss = |e: &Tensor, k: &Tensor| (rays_from_cameras(e, k, 5, 6, 30, 40).unwrap() * &probe).unwrap().sum_all().unwrap();
+        let (ev, kv) = (Var::from_tensor(&e).unwrap(), Var::from_tensor(&k).unwrap());
+        let grads = loss(ev.as_tensor(), kv.as_tensor()).backward().unwrap();
+        for (name, base, var, other_is_k) in [("w2c", &e, &ev, false), ("K", &k, &kv, true)] {
+            let g = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let flat = base.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            for i in 0..flat.len() {
+                let at = |d: f64| {
+                    let mut v = flat.clone();
+                    v[i] += d;
+                    let t = Tensor::from_vec(v, base.dims(), &dev).unwrap();
+                    let s = if other_is_k { loss(&e, &t) } else { loss(&t, &k) };
+                    s.to_scalar::<f64>().unwrap()
+                };
+                let fd = (at(1e-6) - at(-1e-6)) / 2e-6;
+                assert!((g[i] - fd).abs() <= 1e-6 * (1.0 + fd.abs()), "d/d{name}[{i}]: {} vs {fd}", g[i]);
+            }
+        }
+    }
+}

@@ -118,3 +118,53 @@ pub fn nested_combine<R: rand::Rng>(
         scale_factor,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use rand::SeedableRng;
+
+    fn grad_of(loss: &Tensor, v: &Var) -> Vec<f64> {
+        loss.backward().unwrap().get(v.as_tensor()).expect("the gradient was lost").flatten_all().unwrap().to_vec1::<f64>().unwrap()
+    }
+
+    /// The filled depth keeps the gradient of every non-sky pixel and routes the sky pixels' gradient to the
+    /// order statistics their fill value interpolates.
+    #[test]
+    fn sky_fill_keeps_its_gradient() {
+        let dev = Device::Cpu;
+        let n = 40;
+        let depth: Vec<f64> = (0..n).map(|i| 1.0 + i as f64 * 0.1).collect();
+        let sky: Vec<f64> = (0..n).map(|i| if i % 2 == 0 { 0.9 } else { 0.1 }).collect();
+        let d = Var::from_tensor(&Tensor::from_vec(depth, (1, 4, 10), &dev).unwrap()).unwrap();
+        let s = Tensor::from_vec(sky, (1, 4, 10), &dev).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let filled = mono_sky_fill(d.as_tensor(), &s, &mut rng).unwrap();
+        let g = grad_of(&filled.sum_all().unwrap(), &d);
+        // non-sky (odd) pixels pass their own gradient 1; the 20 sky pixels share the q99 of the 20 non-sky depths:
+        // rank 0.99·19 = 18.81 between the 19th (index 37) and 20th (index 39) non-sky values
+        assert!((1..n).step_by(2).filter(|&i| i < 37).all(|i| g[i] == 1.0));
+        assert!((g[37] - (1.0 + 20.0 * 0.19)).abs() < 1e-9 && (g[39] - (1.0 + 20.0 * 0.81)).abs() < 1e-9, "{:?}", &g[36..]);
+        assert!((0..n).step_by(2).all(|i| g[i] == 0.0), "sky depths are replaced");
+    }
+
+    #[test]
+    fn nested_combination_keeps_its_gradient() {
+        let dev = Device::Cpu;
+        let (h, w) = (4, 8);
+        let depth: Vec<f64> = (0..h * w).map(|i| 1.0 + (i % 7) as f64 * 0.2).collect();
+        let metric: Vec<f64> = depth.iter().map(|d| 3.0 * d + 0.05).collect();
+        let sky: Vec<f64> = (0..h * w).map(|i| if i < 6 { 0.8 } else { 0.0 }).collect();
+        let t = |v: Vec<f64>| Tensor::from_vec(v, (1, h, w), &dev).unwrap();
+        let d = Var::from_tensor(&t(depth)).unwrap();
+        let m = Var::from_tensor(&t(metric)).unwrap();
+        let conf = t(vec![2.0; h * w]);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let c = nested_combine(d.as_tensor(), &conf, m.as_tensor(), &t(sky), &[(300.0, 300.0)], &mut rng).unwrap();
+        assert!((c.scale_factor - 3.0).abs() < 0.1);
+        let loss = c.depth.sum_all().unwrap();
+        assert!(grad_of(&loss, &d).iter().any(|&g| g != 0.0), "any-view depth");
+        assert!(grad_of(&loss, &m).iter().any(|&g| g != 0.0), "metric depth reaches the output through the scale");
+    }
+}

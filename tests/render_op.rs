@@ -46,7 +46,7 @@ fn flat(t: &Tensor) -> Vec<f64> {
 fn loss_and_grads(r: &SplatRenderer, g: &Tensor, w2c: &Tensor, k: &[Intrinsics], probe: &Tensor) -> (f64, Vec<f64>, Vec<f64>) {
     let (gv, cv) = (Var::from_tensor(g).unwrap(), Var::from_tensor(w2c).unwrap());
     let out = r.render(gv.as_tensor(), cv.as_tensor(), k).unwrap();
-    assert_eq!(out.dims(), &[k.len(), H, W, RENDER_CHANNELS]);
+    assert_eq!(out.dims(), probe.dims());
     let loss = (out * probe.to_dtype(g.dtype()).unwrap()).unwrap().sum_all().unwrap();
     let grads = loss.backward().unwrap();
     (flat(&loss)[0], flat(grads.get(gv.as_tensor()).unwrap()), flat(grads.get(cv.as_tensor()).unwrap()))
@@ -159,4 +159,58 @@ fn bad_inputs_are_errors() {
     assert!(r.render(&Tensor::zeros((3, 12), DType::F64, &Device::Cpu).unwrap(), &w2c, &k).is_err(), "12 columns is no SH size");
     assert!(r.render(&scene(3, 4), &w2c, &k[..1]).is_err(), "one intrinsics for two cameras");
     assert!(r.render(&scene(3, 4), &w2c.to_dtype(DType::F32).unwrap(), &k).is_err(), "mixed dtypes");
+}
+
+fn numbers(v: &serde_json::Value) -> Vec<f64> {
+    match v {
+        serde_json::Value::Array(a) => a.iter().flat_map(numbers).collect(),
+        x => vec![x.as_f64().expect("a number")],
+    }
+}
+
+/// The op against the independent oracle (torch autograd in f64 through gsplat's projection and a compositor
+/// following its rules: fixtures/gsplat/raster_grads.json): the loss Σ render·probe and its gradients with respect
+/// to every Gaussian attribute and the camera, taken through candle's graph.
+#[test]
+fn op_gradients_match_the_torch_oracle() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/gsplat/raster_grads.json");
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let dev = Device::Cpu;
+    for scene in doc["scenes"].as_array().unwrap() {
+        let n = scene["opacities"].as_array().unwrap().len();
+        let k = numbers(&scene["sh"]).len() / (3 * n);
+        let col = |key: &str, width: usize| Tensor::from_vec(numbers(&scene[key]), (n, width), &dev).unwrap();
+        let packed = Tensor::cat(&[col("means", 3), col("quats_wxyz", 4), col("scales", 3), col("opacities", 1), col("sh", 3 * k)], 1).unwrap();
+        let c = &scene["camera"];
+        let (w, h) = (c["width"].as_u64().unwrap() as usize, c["height"].as_u64().unwrap() as usize);
+        let w2c = Tensor::from_vec(numbers(&c["w2c"])[..12].to_vec(), (1, 3, 4), &dev).unwrap();
+        let k_px = [Intrinsics { fx: c["fx"].as_f64().unwrap(), fy: c["fy"].as_f64().unwrap(), cx: c["cx"].as_f64().unwrap(), cy: c["cy"].as_f64().unwrap() }];
+        let bg = numbers(&scene["background"]);
+        let options = RenderOptions { background: [bg[0] as f32, bg[1] as f32, bg[2] as f32], antialiased: scene["antialiased"].as_bool().unwrap(), ..Default::default() };
+        let r = SplatRenderer { backend: RasterBackend::CpuF64, options, width: w, height: h };
+        let p = &scene["probes"];
+        let (prgb, pa, pd) = (numbers(&p["rgb"]), numbers(&p["alpha"]), numbers(&p["depth"]));
+        let probe: Vec<f64> = (0..w * h).flat_map(|i| [prgb[3 * i], prgb[3 * i + 1], prgb[3 * i + 2], pa[i], pd[i]]).collect();
+        let probe = Tensor::from_vec(probe, (1, h, w, RENDER_CHANNELS), &dev).unwrap();
+        let (loss, dg, dc) = loss_and_grads(&r, &packed, &w2c, &k_px, &probe);
+        let torch = &scene["torch"];
+        let name = scene["name"].as_str().unwrap();
+        let tl = torch["loss"].as_f64().unwrap();
+        assert!((loss - tl).abs() <= 1e-12 * tl.abs().max(1.0), "{name}: loss {loss} vs torch {tl}");
+        let width = packed.dim(1).unwrap();
+        let column = |a: usize, len: usize| -> Vec<f64> { dg.chunks(width).flat_map(|r| r[a..a + len].to_vec()).collect() };
+        for (key, ours) in [
+            ("grad_means", column(0, 3)),
+            ("grad_quats_wxyz", column(3, 4)),
+            ("grad_scales", column(7, 3)),
+            ("grad_opacities", column(10, 1)),
+            ("grad_sh", column(11, 3 * k)),
+            ("grad_w2c", dc.clone()),
+        ] {
+            let theirs = numbers(&torch[key]);
+            let scale = theirs.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
+            let err = ours.iter().zip(&theirs).fold(0f64, |m, (a, b)| m.max((a - b).abs())) / scale;
+            assert!(err <= 1e-12, "{name} {key}: scale-relative error {err:.2e} against torch");
+        }
+    }
 }

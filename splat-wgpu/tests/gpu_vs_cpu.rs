@@ -175,3 +175,34 @@ fn tile_culling_is_conservative() {
         assert!(a.rgb == b.rgb && a.alpha == b.alpha && a.depth == b.depth, "culling changed the image");
     }
 }
+
+/// A render of the same sizes as the previous one allocates no storage buffer, and the reused buffers give what
+/// fresh ones gave, forward and backward (to float-atomic summation order).
+#[test]
+fn repeated_renders_reuse_their_buffers() {
+    let r = Renderer::new().expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)");
+    let mut rng = Rng::new(77);
+    let cam = camera(&mut rng, 61, 47);
+    let g = scene(&mut rng, 300, 1, 0.9, false);
+    let go = out_grads::<f32>(&mut rng, 61 * 47);
+    let o = RenderOptions::default();
+    let close = |a: &Gradients, b: &Gradients, what: &str| {
+        let flat = |g: &Gradients| -> Vec<f32> { g.means.iter().flatten().chain(g.sh.iter().flatten()).chain(g.opacities.iter()).copied().collect() };
+        let (a, b) = (flat(a), flat(b));
+        let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(worst <= 1e-4 * scale, "{what}: gradients differ by {worst} (scale {scale})");
+    };
+    let (out1, grads1) = r.render_backward(&g, &cam, &o, &go).unwrap();
+    let after_first = r.buffer_allocations();
+    assert!(after_first > 0);
+    let (out2, grads2) = r.render_backward(&g, &cam, &o, &go).unwrap();
+    assert_eq!(r.buffer_allocations(), after_first, "the second render of the same scene allocated storage buffers");
+    assert_eq!(out1.rgb, out2.rgb);
+    assert_eq!(out1.alpha, out2.alpha);
+    close(&grads1, &grads2, "second render");
+    // a forward-only render in between, then the backward again: still the fresh result
+    r.render(&g, &cam, &o).unwrap();
+    let (_, grads3) = r.render_backward(&g, &cam, &o, &go).unwrap();
+    close(&grads1, &grads3, "after a forward-only render");
+}

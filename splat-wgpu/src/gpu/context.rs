@@ -31,6 +31,41 @@ pub struct Context {
     pub pipes: Pipelines,
     /// (band passes, upload chunks, intersections) of the latest render, for tests and benchmarks.
     pub last_stats: std::sync::Mutex<(u32, u32, u64)>,
+    pool: std::sync::Mutex<BufferPool>,
+    /// One render at a time: the pool recycles a render's buffers when it ends.
+    run_lock: std::sync::Mutex<()>,
+}
+
+/// Storage buffers kept from one render to the next, by exact size. A training loop renders same-sized scenes at
+/// every step, so after its first step the fixed-size buffers (parameters, projections, images, gradients) are
+/// reused instead of allocated. A reused buffer is cleared to zero first (what a new buffer holds) or overwritten.
+#[derive(Default)]
+struct BufferPool {
+    free: std::collections::HashMap<u64, Vec<wgpu::Buffer>>,
+    lent: Vec<(u64, wgpu::Buffer)>,
+    allocations: u64,
+}
+
+/// Held for the duration of one render; returns the render's buffers to the pool when dropped.
+pub struct RunGuard<'a> {
+    ctx: &'a Context,
+    _lock: std::sync::MutexGuard<'a, ()>,
+}
+
+impl Drop for RunGuard<'_> {
+    fn drop(&mut self) {
+        // the buffers of this render become the pool; sizes it did not use are released
+        let mut pool = self.ctx.pool.lock().unwrap();
+        let lent = std::mem::take(&mut pool.lent);
+        pool.free.clear();
+        for (size, b) in lent {
+            pool.free.entry(size).or_default().push(b);
+        }
+    }
+}
+
+fn padded_size(bytes: u64) -> u64 {
+    bytes.max(16).div_ceil(4) * 4
 }
 
 fn describe(a: &wgpu::Adapter) -> String {
@@ -113,29 +148,75 @@ impl Context {
             max_binding = max_binding.min(b.max(4096));
         }
         let pipes = build_pipelines(&device, native);
-        Ok(Self { device, queue, info, native_float_atomics: native, max_binding, pipes, last_stats: Default::default() })
+        Ok(Self {
+            device,
+            queue,
+            info,
+            native_float_atomics: native,
+            max_binding,
+            pipes,
+            last_stats: Default::default(),
+            pool: Default::default(),
+            run_lock: Default::default(),
+        })
     }
 
-    pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
-        self.device.create_buffer(&wgpu::BufferDescriptor {
+    /// Starts a render: serialises renders and recycles this one's buffers when the guard drops.
+    pub fn begin_run(&self) -> RunGuard<'_> {
+        RunGuard { ctx: self, _lock: self.run_lock.lock().unwrap_or_else(|e| e.into_inner()) }
+    }
+
+    /// Storage buffers created so far (reused ones are not counted again).
+    pub fn buffer_allocations(&self) -> u64 {
+        self.pool.lock().unwrap().allocations
+    }
+
+    fn reuse(&self, size: u64) -> Option<wgpu::Buffer> {
+        let mut pool = self.pool.lock().unwrap();
+        let b = pool.free.get_mut(&size).and_then(Vec::pop)?;
+        pool.lent.push((size, b.clone()));
+        Some(b)
+    }
+
+    fn fresh(&self, label: &str, size: u64) -> wgpu::Buffer {
+        let b = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
-            size: bytes.max(16).div_ceil(4) * 4,
+            size,
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
-        })
+        });
+        let mut pool = self.pool.lock().unwrap();
+        pool.allocations += 1;
+        pool.lent.push((size, b.clone()));
+        b
     }
 
-    pub fn storage_init(&self, label: &str, data: &[u8]) -> wgpu::Buffer {
-        if data.len() < 16 {
-            let mut v = data.to_vec();
-            v.resize(16, 0);
-            return self.storage_init(label, &v);
+    /// A zero-filled storage buffer of at least `bytes` bytes.
+    pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        let size = padded_size(bytes);
+        match self.reuse(size) {
+            Some(b) => {
+                let mut enc = self.encoder();
+                enc.clear_buffer(&b, 0, None);
+                self.queue.submit([enc.finish()]);
+                b
+            }
+            None => self.fresh(label, size),
         }
-        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some(label),
-            contents: data,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
-        })
+    }
+
+    /// A storage buffer holding `data` (zero-padded to the buffer size).
+    pub fn storage_init(&self, label: &str, data: &[u8]) -> wgpu::Buffer {
+        let size = padded_size(data.len() as u64);
+        let b = self.reuse(size).unwrap_or_else(|| self.fresh(label, size));
+        if data.len() as u64 == size {
+            self.queue.write_buffer(&b, 0, data);
+        } else {
+            let mut v = data.to_vec();
+            v.resize(size as usize, 0);
+            self.queue.write_buffer(&b, 0, &v);
+        }
+        b
     }
 
     pub fn uniform<T: bytemuck::Pod>(&self, v: &T) -> wgpu::Buffer {

@@ -33,6 +33,12 @@ impl Renderer {
         self.ctx.native_float_atomics
     }
 
+    /// Storage buffers allocated so far: a render of the same sizes as the previous one reuses all of its
+    /// fixed-size buffers (parameters, projections, images, gradients) instead of allocating them.
+    pub fn buffer_allocations(&self) -> u64 {
+        self.ctx.buffer_allocations()
+    }
+
     /// (band passes, Gaussian upload chunks, tile intersections) of the latest render.
     pub fn last_stats(&self) -> (u32, u32, u64) {
         *self.ctx.last_stats.lock().unwrap()

@@ -118,6 +118,7 @@ impl Context {
 
     /// Runs only the projection and reads its per-Gaussian outputs back (for parity tests and debugging).
     pub fn project_only(&self, g: &Gaussians, cam: &Camera, o: &RenderOptions) -> Result<Vec<crate::cpu::project::Projected<f32>>> {
+        let _run = self.begin_run();
         g.validate()?;
         cam.validate()?;
         o.validate()?;
@@ -185,6 +186,7 @@ impl Context {
         o: &RenderOptions,
         grad_out: Option<&OutputGrads>,
     ) -> Result<(RenderOutput, Option<Gradients>)> {
+        let _run = self.begin_run();
         g.validate()?;
         cam.validate()?;
         o.validate()?;

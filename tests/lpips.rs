@@ -117,8 +117,16 @@ fn identical_images_and_layer_sum() {
     assert!(layers.iter().all(|l| values(l)[0] > 0.0));
 }
 
-/// Timing of one LPIPS loss evaluation + backward (f32, VGG and AlexNet, 2 x 256x256): `cargo test --release --test
-/// lpips -- --ignored --nocapture`.
+/// CPU seconds (user + system) of this process so far, from /proc/self/stat (wall time is unreliable on a shared box).
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let fields: Vec<&str> = stat.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+    let ticks = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// Timing of one LPIPS loss evaluation + backward (f32, VGG and AlexNet, 2 x 256x256), wall and CPU seconds:
+/// `cargo test --release --test lpips timing -- --ignored --nocapture`.
 #[test]
 #[ignore]
 fn timing_256() {
@@ -127,18 +135,22 @@ fn timing_256() {
         let a = Tensor::rand(0f32, 1.0, (2, 3, 256, 256), &Device::Cpu).unwrap();
         let b = Tensor::rand(0f32, 1.0, (2, 3, 256, 256), &Device::Cpu).unwrap();
         for _ in 0..2 {
-            let t = Instant::now();
-            let d = model.forward(&a, &b).unwrap();
-            let fwd = t.elapsed();
+            let clock = |f: &mut dyn FnMut()| {
+                let (t, c) = (Instant::now(), cpu_seconds());
+                f();
+                format!("{:.2}s wall / {:.2}s cpu", t.elapsed().as_secs_f64(), cpu_seconds() - c)
+            };
+            let untracked = clock(&mut || {
+                model.forward(&a, &b).unwrap();
+            });
             let v = Var::from_tensor(&a).unwrap();
-            let t = Instant::now();
-            let d2 = model.forward(v.as_tensor(), &b).unwrap();
-            let tracked = t.elapsed();
-            let t = Instant::now();
-            let g = d2.sum_all().unwrap().backward().unwrap();
-            let bwd = t.elapsed();
-            assert!(g.get(v.as_tensor()).is_some());
-            println!("{net:?} 2x256x256 f32: forward (untracked) {fwd:.2?}, forward (tracked) {tracked:.2?}, backward {bwd:.2?}; {:?}", values(&d));
+            let mut d = None;
+            let tracked = clock(&mut || d = Some(model.forward(v.as_tensor(), &b).unwrap()));
+            let bwd = clock(&mut || {
+                let g = d.take().unwrap().sum_all().unwrap().backward().unwrap();
+                assert!(g.get(v.as_tensor()).is_some());
+            });
+            println!("{net:?} 2x256x256 f32: forward untracked {untracked}; tracked {tracked}; backward {bwd}");
         }
     }
 }

@@ -439,7 +439,7 @@ impl NormalizeChannels {
         out.par_chunks_mut(c * hw).zip(norms.par_chunks(hw)).for_each(|(img, nr)| {
             for plane in img.chunks_exact_mut(hw) {
                 for (v, &r) in plane.iter_mut().zip(nr) {
-                    *v = *v / (r + eps);
+                    *v /= r + eps;
                 }
             }
         });
@@ -687,7 +687,7 @@ impl ConvBiasRelu {
         // dL/d(pre-activation): the ReLU passes where its output is > 0 (torch's threshold_backward)
         let mut gm = host_vec::<T>(grad)?;
         gm.par_iter_mut().zip(y.par_iter()).for_each(|(gv, &yv)| {
-            if !(yv > zero::<T>()) {
+            if yv.partial_cmp(&zero::<T>()) != Some(std::cmp::Ordering::Greater) {
                 *gv = zero::<T>();
             }
         });

@@ -15,5 +15,5 @@ pub mod sh;
 pub mod types;
 
 pub use real::Real;
-pub use gpu::{Renderer, RendererConfig};
+pub use gpu::{GpuForward, Renderer, RendererConfig};
 pub use types::*;

@@ -206,3 +206,27 @@ fn repeated_renders_reuse_their_buffers() {
     let (_, grads3) = r.render_backward(&g, &cam, &o, &go).unwrap();
     close(&grads1, &grads3, "after a forward-only render");
 }
+
+/// A kept forward's backward (the forward is not run again) equals the one-call forward+backward.
+#[test]
+fn kept_forward_backward_equals_the_one_call_backward() {
+    let r = renderer();
+    let mut rng = Rng::new(78);
+    let cam = camera(&mut rng, 53, 41);
+    let g = scene(&mut rng, 250, 2, 0.95, false);
+    let go = out_grads::<f32>(&mut rng, 53 * 41);
+    let o = RenderOptions::default();
+    let (out_a, grads_a) = r.render_backward(&g, &cam, &o, &go).unwrap();
+    let (out_b, kept) = r.render_keep(&g, &cam, &o).unwrap();
+    // other renders in between must not disturb the kept state
+    r.render(&scene(&mut rng, 250, 2, 0.95, false), &cam, &o).unwrap();
+    let grads_b = r.backward(&kept, &go).unwrap();
+    assert_eq!(out_a.rgb, out_b.rgb);
+    let (cpu_out, cpu) = cpu::render_backward(&g, &cam, &o, &go).unwrap();
+    assert!(max_abs_diff(&out_b, &cpu_out).0 < 1e-5);
+    for (name, a, b) in [("kept", &grads_b, &grads_a), ("cpu", &cpu, &grads_b)] {
+        let scale = a.means.iter().flatten().fold(0f32, |m, v| m.max(v.abs()));
+        let d = a.means.iter().flatten().zip(b.means.iter().flatten()).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(d <= 1e-3 * scale, "{name}: mean gradients differ by {d} (scale {scale})");
+    }
+}

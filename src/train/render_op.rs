@@ -6,9 +6,10 @@
 //! are plain numbers of the op (no gradient is computed for them, so they are not tensor inputs that could silently
 //! lose one). Output `[V, H, W, 5]`: RGB, alpha and the alpha-weighted depth `Σ zᵢαᵢTᵢ`.
 //!
-//! Backends: the CPU reference in f64 (the oracle; keeps its forward state, so the backward never re-runs the
-//! forward) or f32, and the wgpu renderer (its backward re-runs the forward on the device: splat-wgpu has no
-//! retained-state API yet). splat-wgpu knows nothing of candle: this file is the whole bridge.
+//! Backends: the CPU reference in f64 (the oracle) or f32, and the wgpu renderer (pipelines built once per
+//! `Renderer`, storage buffers pooled across steps). Each keeps its forward state (projections, tile lists, pixel
+//! state; on the device for the GPU) until the backward, which therefore never re-runs the forward.
+//! splat-wgpu knows nothing of candle: this file is the whole bridge.
 
 use std::sync::{Arc, Mutex};
 
@@ -105,8 +106,8 @@ impl SplatRenderer {
 enum Kept {
     F64(Vec<ForwardState<f64>>),
     F32(Vec<ForwardState<f32>>),
-    /// The GPU keeps nothing on the host; its backward re-renders.
-    Gpu,
+    /// Device-side state of each view's forward.
+    Gpu(Vec<splat_wgpu::GpuForward>),
 }
 
 struct RenderOp {
@@ -273,10 +274,13 @@ impl CustomOp2 for RenderOp {
             RasterBackend::Gpu(r) => {
                 let g = unpack::<f32>(&packed, self.sh_degree);
                 let mut out = Vec::new();
+                let mut kept = Vec::with_capacity(self.views());
                 for v in 0..self.views() {
-                    write_pixels(&mut out, &r.render(&g, &self.camera::<f32>(&w2c, v), &self.cfg.options).map_err(msg)?);
+                    let (img, st) = r.render_keep(&g, &self.camera::<f32>(&w2c, v), &self.cfg.options).map_err(msg)?;
+                    write_pixels(&mut out, &img);
+                    kept.push(st);
                 }
-                (out, Kept::Gpu)
+                (out, Kept::Gpu(kept))
             }
         };
         *self.state.lock().unwrap() = Some(kept);
@@ -290,18 +294,16 @@ impl CustomOp2 for RenderOp {
         let g_out = grad_res.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
         let k = splat_wgpu::sh_coeffs(self.sh_degree);
         let npix = self.cfg.width * self.cfg.height;
-        let o = &self.cfg.options;
         let kept = self.state.lock().unwrap().take().ok_or_else(|| candle_core::Error::Msg("render op: backward without forward state".into()))?;
         let mut g_packed = vec![0f64; packed.len()];
         let mut g_cam = vec![0f64; cams.len()];
         match kept {
             Kept::F64(states) => self.cpu_backward(&states, &packed, &cams, &g_out, &mut g_packed, &mut g_cam)?,
             Kept::F32(states) => self.cpu_backward(&states, &packed, &cams, &g_out, &mut g_packed, &mut g_cam)?,
-            Kept::Gpu => {
+            Kept::Gpu(states) => {
                 let RasterBackend::Gpu(r) = &self.cfg.backend else { unreachable!("GPU state from a CPU backend") };
-                let g = unpack::<f32>(&packed, self.sh_degree);
-                for v in 0..self.views() {
-                    let (_, gr) = r.render_backward(&g, &self.camera(&cams, v), o, &grads_of_view(&g_out, v, npix)).map_err(msg)?;
+                for (v, st) in states.iter().enumerate() {
+                    let gr = r.backward(st, &grads_of_view(&g_out, v, npix)).map_err(msg)?;
                     accumulate(&mut g_packed, &mut g_cam[v * 12..(v + 1) * 12], &gr, k);
                 }
             }

@@ -31,7 +31,7 @@ pub struct Context {
     pub pipes: Pipelines,
     /// (band passes, upload chunks, intersections) of the latest render, for tests and benchmarks.
     pub last_stats: std::sync::Mutex<(u32, u32, u64)>,
-    pool: std::sync::Mutex<BufferPool>,
+    pub(crate) pool: std::sync::Arc<std::sync::Mutex<BufferPool>>,
     /// One render at a time: the pool recycles a render's buffers when it ends.
     run_lock: std::sync::Mutex<()>,
 }
@@ -39,11 +39,25 @@ pub struct Context {
 /// Storage buffers kept from one render to the next, by exact size. A training loop renders same-sized scenes at
 /// every step, so after its first step the fixed-size buffers (parameters, projections, images, gradients) are
 /// reused instead of allocated. A reused buffer is cleared to zero first (what a new buffer holds) or overwritten.
+/// Buffers no render asked for in the last `POOL_GENERATIONS` renders are released.
 #[derive(Default)]
-struct BufferPool {
-    free: std::collections::HashMap<u64, Vec<wgpu::Buffer>>,
+pub(crate) struct BufferPool {
+    free: std::collections::HashMap<u64, Vec<(wgpu::Buffer, u64)>>,
     lent: Vec<(u64, wgpu::Buffer)>,
     allocations: u64,
+    generation: u64,
+}
+
+const POOL_GENERATIONS: u64 = 4;
+
+impl BufferPool {
+    /// Hands buffers back (from a finished render, or from a dropped kept forward).
+    pub(crate) fn give_back(&mut self, bufs: impl IntoIterator<Item = (u64, wgpu::Buffer)>) {
+        let gen = self.generation;
+        for (size, b) in bufs {
+            self.free.entry(size).or_default().push((b, gen));
+        }
+    }
 }
 
 /// Held for the duration of one render; returns the render's buffers to the pool when dropped.
@@ -54,13 +68,15 @@ pub struct RunGuard<'a> {
 
 impl Drop for RunGuard<'_> {
     fn drop(&mut self) {
-        // the buffers of this render become the pool; sizes it did not use are released
         let mut pool = self.ctx.pool.lock().unwrap();
+        pool.generation += 1;
         let lent = std::mem::take(&mut pool.lent);
-        pool.free.clear();
-        for (size, b) in lent {
-            pool.free.entry(size).or_default().push(b);
+        pool.give_back(lent);
+        let oldest = pool.generation.saturating_sub(POOL_GENERATIONS);
+        for list in pool.free.values_mut() {
+            list.retain(|(_, g)| *g >= oldest);
         }
+        pool.free.retain(|_, l| !l.is_empty());
     }
 }
 
@@ -166,6 +182,11 @@ impl Context {
         RunGuard { ctx: self, _lock: self.run_lock.lock().unwrap_or_else(|e| e.into_inner()) }
     }
 
+    /// Takes buffers out of the current render's hand-back: a kept forward state owns them until it is dropped.
+    pub fn keep_out_of_pool(&self, bufs: &[wgpu::Buffer]) {
+        self.pool.lock().unwrap().lent.retain(|(_, b)| !bufs.contains(b));
+    }
+
     /// Storage buffers created so far (reused ones are not counted again).
     pub fn buffer_allocations(&self) -> u64 {
         self.pool.lock().unwrap().allocations
@@ -173,7 +194,7 @@ impl Context {
 
     fn reuse(&self, size: u64) -> Option<wgpu::Buffer> {
         let mut pool = self.pool.lock().unwrap();
-        let b = pool.free.get_mut(&size).and_then(Vec::pop)?;
+        let (b, _) = pool.free.get_mut(&size).and_then(Vec::pop)?;
         pool.lent.push((size, b.clone()));
         Some(b)
     }

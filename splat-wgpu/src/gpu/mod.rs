@@ -3,6 +3,7 @@ mod context;
 mod render;
 
 pub use context::{RendererConfig, ADAPTER_ENV, NO_FLOAT_ATOMICS_ENV};
+pub use render::GpuForward;
 
 use crate::types::{Camera, Gaussians, Gradients, OutputGrads, RenderOptions, RenderOutput};
 use anyhow::Result;
@@ -52,6 +53,18 @@ impl Renderer {
 
     pub fn render(&self, g: &Gaussians, cam: &Camera, opts: &RenderOptions) -> Result<RenderOutput> {
         Ok(self.ctx.run(g, cam, opts, None)?.0)
+    }
+
+    /// Renders and keeps on the device what [`Renderer::backward`] needs, so a later backward (once the loss's
+    /// gradient is known) does not run the forward again.
+    pub fn render_keep(&self, g: &Gaussians, cam: &Camera, opts: &RenderOptions) -> Result<(RenderOutput, GpuForward)> {
+        let (out, kept) = self.ctx.forward(g, cam, opts, true)?;
+        Ok((out, kept.expect("kept state requested")))
+    }
+
+    /// Back-propagates `grad_out` through a kept forward.
+    pub fn backward(&self, kept: &GpuForward, grad_out: &OutputGrads) -> Result<Gradients> {
+        self.ctx.backward(kept, grad_out)
     }
 
     /// Renders and back-propagates `grad_out` (the gradient of a scalar loss with respect to the outputs).

@@ -179,6 +179,7 @@ impl Context {
             .collect())
     }
 
+    /// Forward (and, with `grad_out`, backward) in one call.
     pub fn run(
         &self,
         g: &Gaussians,
@@ -186,15 +187,52 @@ impl Context {
         o: &RenderOptions,
         grad_out: Option<&OutputGrads>,
     ) -> Result<(RenderOutput, Option<Gradients>)> {
+        if let Some(go) = grad_out {
+            go.validate((cam.width * cam.height) as usize)?;
+        }
+        let (out, kept) = self.forward(g, cam, o, grad_out.is_some())?;
+        match (grad_out, kept) {
+            (Some(go), Some(kept)) => Ok((out, Some(self.backward(&kept, go)?))),
+            _ => Ok((out, None)),
+        }
+    }
+
+    /// The backward of a kept forward: the rasterizer's backward over the kept tile lists and pixel state, then
+    /// the projection backward. The forward is not run again.
+    pub fn backward(&self, kept: &GpuForward, grad_out: &OutputGrads) -> Result<Gradients> {
+        let _run = self.begin_run();
+        let (n, k) = (kept.n, kept.k);
+        let npix = (kept.width * kept.height) as usize;
+        grad_out.validate(npix)?;
+        if n == 0 {
+            return Ok(Gradients::zeros(0, k));
+        }
+        let mut v = Vec::with_capacity(npix * 5);
+        for i in 0..npix {
+            v.extend_from_slice(&grad_out.rgb[i]);
+            v.push(grad_out.alpha[i]);
+            v.push(grad_out.depth[i]);
+        }
+        let gout = self.storage_init("grad out", bytemuck::cast_slice(&v));
+        let g2d = self.storage("grad2d", n as u64 * GRAD2D_STRIDE * 4);
+        let mut enc = self.encoder();
+        for band in &kept.bands {
+            let u = self.uniform(&band.frame);
+            let bg = self.bind(&self.pipes.raster_bwd, &[(0, &u), (1, &kept.proj), (2, &band.gids), (3, &band.ranges), (4, &kept.pixel_state), (5, &gout), (6, &g2d)]);
+            self.dispatch_xy(&mut enc, &self.pipes.raster_bwd, &bg, kept.tiles_x, band.rows.1 - band.rows.0);
+        }
+        self.queue.submit([enc.finish()]);
+        self.projection_backward(kept, &g2d)
+    }
+
+    /// The forward pass; with `keep`, also the state `backward` needs (held outside the buffer pool).
+    pub fn forward(&self, g: &Gaussians, cam: &Camera, o: &RenderOptions, keep: bool) -> Result<(RenderOutput, Option<GpuForward>)> {
         let _run = self.begin_run();
         g.validate()?;
         cam.validate()?;
         o.validate()?;
         let (w, h) = (cam.width, cam.height);
         let npix = (w * h) as usize;
-        if let Some(go) = grad_out {
-            go.validate(npix)?;
-        }
         let n = g.len();
         let k = sh_coeffs(g.sh_degree);
         let base = self.frame(cam, o, k, g.sh_degree);
@@ -202,8 +240,8 @@ impl Context {
         let tiles_y = h.div_ceil(TILE);
         if n == 0 {
             let out = RenderOutput { width: w, height: h, rgb: vec![o.background; npix], alpha: vec![0.0; npix], depth: vec![0.0; npix] };
-            let grads = grad_out.map(|_| Gradients::zeros(0, k));
-            return Ok((out, grads));
+            let kept = keep.then(|| GpuForward::empty(k, w, h, tiles_x, base, self));
+            return Ok((out, kept));
         }
         // Per-Gaussian buffers must fit one binding; params and SH are uploaded in chunks that do.
         let max_b = self.max_binding;
@@ -263,22 +301,7 @@ impl Context {
         let out_rgba = self.storage("out rgba", npix as u64 * 16);
         let out_depth = self.storage("out depth", npix as u64 * 4);
         let state = self.storage("pixel state", npix as u64 * 8);
-        let backward = grad_out.map(|go| {
-            let mut v = Vec::with_capacity(npix * 5);
-            for i in 0..npix {
-                v.extend_from_slice(&go.rgb[i]);
-                v.push(go.alpha[i]);
-                v.push(go.depth[i]);
-            }
-            let gout = self.storage_init("grad out", bytemuck::cast_slice(&v));
-            let g2d = self.storage("grad2d", n as u64 * GRAD2D_STRIDE * 4);
-            (gout, g2d)
-        });
-        if let Some((_, g2d)) = &backward {
-            let mut enc = self.encoder();
-            enc.clear_buffer(g2d, 0, None);
-            self.queue.submit([enc.finish()]);
-        }
+        let mut kept_bands = Vec::new();
 
         // Bands of tile rows, split in halves while a band's intersections exceed the cap.
         let cap = (max_b / 4).min(o.max_intersections_per_pass.map(|c| c as u64).unwrap_or(u64::MAX)).min(u32::MAX as u64 / 2);
@@ -331,13 +354,9 @@ impl Context {
             self.dispatch_xy(&mut enc, &self.pipes.raster, &bg, tiles_x, ty1 - ty0);
             self.queue.submit([enc.finish()]);
             self.stage(&mut tp, "ranges+raster");
-            let mut enc = self.encoder();
-            if let Some((gout, g2d)) = &backward {
-                let bg = self.bind(&self.pipes.raster_bwd, &[(0, &u), (1, &proj), (2, &ig), (3, &ranges), (4, &state), (5, gout), (6, g2d)]);
-                self.dispatch_xy(&mut enc, &self.pipes.raster_bwd, &bg, tiles_x, ty1 - ty0);
+            if keep {
+                kept_bands.push(KeptBand { frame: f, rows: (ty0, ty1), gids: ig, ranges });
             }
-            self.queue.submit([enc.finish()]);
-            self.stage(&mut tp, "raster backward");
         }
 
         *self.last_stats.lock().unwrap() = (passes, chunks.len() as u32, total_isect);
@@ -350,11 +369,22 @@ impl Context {
             alpha: (0..npix).map(|i| rgba[4 * i + 3]).collect(),
             depth,
         };
-        let Some((_, g2d)) = &backward else { return Ok((out, None)) };
+        if !keep {
+            return Ok((out, None));
+        }
+        let kept = GpuForward { pool: self.pool.clone(), n, k, width: w, height: h, tiles_x, base, chunks, proj, pixel_state: state, bands: kept_bands };
+        self.keep_out_of_pool(&kept.buffers());
+        Ok((out, Some(kept)))
+    }
+
+    /// Projection backward (2D gradients -> Gaussian parameters and camera) over the kept upload chunks.
+    fn projection_backward(&self, kept: &GpuForward, g2d: &wgpu::Buffer) -> Result<Gradients> {
+        let (n, k, base) = (kept.n, kept.k, kept.base);
+        let chunks = &kept.chunks;
 
         let mut grads = Gradients::zeros(n, k);
         let mut cam_sum = [0f64; 12];
-        for c in &chunks {
+        for c in chunks {
             let mut f = base;
             f.counts[0] = c.len as u32;
             f.counts[1] = c.base as u32;
@@ -394,6 +424,67 @@ impl Context {
             }
             grads.w2c[r][3] = cam_sum[9 + r] as f32;
         }
-        Ok((out, Some(grads)))
+        Ok(grads)
     }
 }
+
+/// One band of tile rows of a kept forward: its uniforms, sorted Gaussian ids and tile ranges.
+struct KeptBand {
+    frame: FrameU,
+    rows: (u32, u32),
+    gids: wgpu::Buffer,
+    ranges: wgpu::Buffer,
+}
+
+/// What a GPU forward keeps for its backward: the uploaded parameters, projections, per-band tile lists and the
+/// per-pixel state (final transmittance, last contributor). It lives on the device until dropped.
+pub struct GpuForward {
+    /// where the buffers go back when this state is dropped
+    pool: std::sync::Arc<std::sync::Mutex<super::context::BufferPool>>,
+    n: usize,
+    k: usize,
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    base: FrameU,
+    chunks: Vec<Chunk>,
+    proj: wgpu::Buffer,
+    pixel_state: wgpu::Buffer,
+    bands: Vec<KeptBand>,
+}
+
+impl GpuForward {
+    fn empty(k: usize, width: u32, height: u32, tiles_x: u32, base: FrameU, ctx: &Context) -> Self {
+        let proj = ctx.storage("proj", 16);
+        let pixel_state = ctx.storage("pixel state", 16);
+        let kept = Self { pool: ctx.pool.clone(), n: 0, k, width, height, tiles_x, base, chunks: Vec::new(), proj, pixel_state, bands: Vec::new() };
+        ctx.keep_out_of_pool(&kept.buffers());
+        kept
+    }
+
+    fn buffers(&self) -> Vec<wgpu::Buffer> {
+        self.sized_buffers().into_iter().map(|(_, b)| b).collect()
+    }
+
+    fn sized_buffers(&self) -> Vec<(u64, wgpu::Buffer)> {
+        let sized = |b: &wgpu::Buffer| (b.size(), b.clone());
+        let mut v = vec![sized(&self.proj), sized(&self.pixel_state)];
+        for c in &self.chunks {
+            v.extend([sized(&c.params), sized(&c.sh)]);
+        }
+        for b in &self.bands {
+            v.extend([sized(&b.gids), sized(&b.ranges)]);
+        }
+        v
+    }
+}
+
+impl Drop for GpuForward {
+    fn drop(&mut self) {
+        let bufs = self.sized_buffers();
+        if let Ok(mut pool) = self.pool.lock() {
+            pool.give_back(bufs);
+        }
+    }
+}
+

@@ -23,6 +23,37 @@ enum Command {
     Render(RenderArgs),
     /// Time a real-sized network with random weights (per stage, with peak memory).
     Bench(BenchArgs),
+    /// Turn a DA3 checkpoint into a Raymap-Guided Coupling (RGC) checkpoint: Gaussians lifted from rays and depth.
+    RgcInit(RgcInitArgs),
+}
+
+#[derive(Args)]
+struct RgcInitArgs {
+    /// DA3 any-view model: a folder with config.json + model.safetensors, or an HF repo id.
+    #[arg(long)]
+    model: String,
+    /// Output model folder (config.json + model.safetensors).
+    #[arg(short, long)]
+    output: PathBuf,
+    /// SH degree of a new Gaussian head (DA3-GIANT keeps its own).
+    #[arg(long, default_value_t = 0)]
+    sh_degree: usize,
+    /// Seeds the initialisation of the new layers.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn rgc_init(args: RgcInitArgs) -> Result<()> {
+    let init = nodrift3r::model::rgc_init::init_checkpoint(&args.model, &args.output, args.sh_degree, args.seed)?;
+    println!(
+        "wrote the RGC model {} (SH degree {}, colour residual {}): {} Gaussian-head tensors copied from the depth head, {} initialised",
+        args.output.display(),
+        init.rgc.sh_degree,
+        init.rgc.colour_residual,
+        init.copied.len(),
+        init.initialised.len()
+    );
+    Ok(())
 }
 
 #[derive(Args)]
@@ -216,6 +247,7 @@ fn main() {
         Command::Reconstruct(a) => reconstruct(a),
         Command::Render(a) => render(a),
         Command::Bench(a) => bench(a),
+        Command::RgcInit(a) => rgc_init(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -94,7 +94,15 @@ fn reconstruct(model: &Path, out: &Path) -> std::process::Output {
 #[test]
 fn reconstruct_exports_rgc_gaussians() {
     let model = temp_dir("cli-model");
-    init_checkpoint(common::fixture_dir("da3/swiglu").to_str().unwrap(), &model, 0, 3).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_nodrift3r"))
+        .args(["rgc-init", "--model"])
+        .arg(common::fixture_dir("da3/swiglu"))
+        .arg("-o")
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("copied from the depth head"));
     let out = temp_dir("cli-out");
     let o = reconstruct(&model, &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -113,4 +121,9 @@ fn reconstruct_exports_rgc_gaussians() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("sh_degree") && err.contains("config.json"), "{err}");
+    // converting a metric model (no ray head) is refused with the file named
+    let o = Command::new(env!("CARGO_BIN_EXE_nodrift3r")).args(["rgc-init", "--model"]).arg(common::fixture_dir("da3/metric")).arg("-o").arg(temp_dir("cli-metric")).output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("config.json") && err.contains("DualDPT"), "{err}");
 }

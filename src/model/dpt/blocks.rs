@@ -400,6 +400,27 @@ where
     Ok((merged, trace))
 }
 
+/// The frame of every head forward: checks the 4 feature levels, then runs `f(chunk, geometry, (first view, views),
+/// trace)` on chunks of `cfg.chunk_size` views and concatenates each output field (and the traces) along the views.
+pub(super) fn run_chunked<F>(
+    cfg: &DptConfig,
+    feats: &[Tensor],
+    (ph, pw, h, w): (usize, usize, usize, usize),
+    traced: bool,
+    mut f: F,
+) -> anyhow::Result<(Vec<Tensor>, Option<Trace>)>
+where
+    F: FnMut(&[Tensor], &ImageGeom, (usize, usize), &mut Option<Trace>) -> anyhow::Result<Vec<Tensor>>,
+{
+    let n = check_feats(feats, cfg.dim_in)?;
+    let g = ImageGeom::new(ph, pw, h, w, cfg.patch_size)?;
+    chunked(n, cfg.chunk_size, |s0, len| {
+        let mut trace = traced.then(Trace::new);
+        let o = f(&narrow_all(feats, s0, len)?, &g, (s0, len), &mut trace)?;
+        Ok((o, trace))
+    })
+}
+
 pub(super) fn check_feats(feats: &[Tensor], dim_in: usize) -> anyhow::Result<usize> {
     ensure!(feats.len() == 4, "DPT head expects 4 feature levels, got {}", feats.len());
     let (n, np, c) = feats[0].dims3().context("DPT head input 0 must be [B·S, Np, C]")?;

@@ -108,13 +108,7 @@ impl DualDpt {
         w: usize,
         traced: bool,
     ) -> anyhow::Result<(DualDptOutput, Option<Trace>)> {
-        let n = check_feats(feats, self.cfg.dim_in)?;
-        let g = ImageGeom::new(ph, pw, h, w, self.cfg.patch_size)?;
-        let (o, trace) = chunked(n, self.cfg.chunk_size, |s0, len| {
-            let mut trace = traced.then(Trace::new);
-            let o = self.forward_chunk(&narrow_all(feats, s0, len)?, &g, &mut trace)?;
-            Ok((o, trace))
-        })?;
+        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, |chunk, g, _, trace| self.forward_chunk(chunk, g, trace))?;
         let mut it = o.into_iter();
         let mut next = || it.next().context("DualDPT: missing output field");
         let out = DualDptOutput { depth: next()?, depth_conf: next()?, ray: next()?, ray_conf: next()? };
@@ -215,15 +209,11 @@ impl Dpt {
         w: usize,
         traced: bool,
     ) -> anyhow::Result<(DptOutput, Option<Trace>)> {
-        let n = check_feats(feats, self.cfg.dim_in)?;
-        let g = ImageGeom::new(ph, pw, h, w, self.cfg.patch_size)?;
-        let (o, trace) = chunked(n, self.cfg.chunk_size, |s0, len| {
-            let mut trace = traced.then(Trace::new);
-            let chunk = narrow_all(feats, s0, len)?;
-            let m = full_resolution_neck(&self.stages, &self.main, &self.output_conv1, &chunk, &g, self.cfg.upsample, &mut trace)?;
+        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, |chunk, g, _, trace| {
+            let m = full_resolution_neck(&self.stages, &self.main, &self.output_conv1, chunk, g, self.cfg.upsample, trace)?;
             let depth = channel(&self.output_conv2.forward(&m)?, 0)?.exp()?;
             let sky = channel(&self.sky_output_conv2.forward(&m)?, 0)?.relu()?;
-            Ok((vec![depth, sky], trace))
+            Ok(vec![depth, sky])
         })?;
         let [depth, sky]: [Tensor; 2] = o.try_into().map_err(|_| anyhow::anyhow!("DPT: wrong output count"))?;
         Ok((DptOutput { depth, sky }, trace))
@@ -296,23 +286,20 @@ impl GsDpt {
         w: usize,
         traced: bool,
     ) -> anyhow::Result<(GsDptOutput, Option<Trace>)> {
-        let n = check_feats(feats, self.cfg.dim_in)?;
-        let g = ImageGeom::new(ph, pw, h, w, self.cfg.patch_size)?;
+        let n = feats.first().map(|f| f.dim(0)).transpose()?.unwrap_or(0);
         let dims = images.dims();
         if dims != [n, 3, h, w] {
             bail!("GSDPT images have shape {dims:?}, expected [{n}, 3, {h}, {w}]");
         }
-        let (o, trace) = chunked(n, self.cfg.chunk_size, |s0, len| {
-            let mut trace = traced.then(Trace::new);
-            let chunk = narrow_all(feats, s0, len)?;
-            let m = full_resolution_neck(&self.stages, &self.main, &self.output_conv1, &chunk, &g, self.cfg.upsample, &mut trace)?;
+        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, |chunk, g, (s0, len), trace| {
+            let m = full_resolution_neck(&self.stages, &self.main, &self.output_conv1, chunk, g, self.cfg.upsample, trace)?;
             let m = (m + self.merge_images(&images.narrow(0, s0, len)?)?)?;
             let m = add_pos_embed(&m, g.h, g.w)?;
             let logits = self.output_conv2.forward(&m)?.permute((0, 2, 3, 1))?;
             let c = self.cfg.output_dim;
             let raw = logits.narrow(3, 0, c - 1)?.contiguous()?;
             let conf = candle_nn::ops::sigmoid(&logits.narrow(3, c - 1, 1)?.squeeze(3)?)?;
-            Ok((vec![raw, conf], trace))
+            Ok(vec![raw, conf])
         })?;
         let [raw_gs, raw_gs_conf]: [Tensor; 2] = o.try_into().map_err(|_| anyhow::anyhow!("GSDPT: wrong output count"))?;
         Ok((GsDptOutput { raw_gs, raw_gs_conf }, trace))

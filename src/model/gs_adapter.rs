@@ -47,7 +47,9 @@ pub struct Gaussians {
     pub means: Tensor,
     /// [B, N, 3]
     pub scales: Tensor,
-    /// [B, N, 4], (x, y, z, w) with w ≥ 0 (the reference calls the field "wxyz"; see spec d.3 step 6).
+    /// [B, N, 4]: the quaternion the rasterizer and the PLY read as (w, x, y, z). RGC models fill it in that order.
+    /// DA3-GIANT's adapter is the one exception: it stores its (x, y, z, w) array (w ≥ 0) here unchanged, as the
+    /// reference feeds it to gsplat (spec d.3 step 6); kept only for parity with the reference's renders.
     pub rotations: Tensor,
     /// [B, N, 3, d_sh]
     pub harmonics: Tensor,

@@ -6,15 +6,11 @@
 //! backgrounds and one antialiased scene; every discrete decision sits well away from its threshold.
 //!
 //! Errors are "scale-relative": max |ours - torch| over an array divided by max |torch| of that array.
+mod common;
+
+use common::{arr, chunks, json_camera, json_gaussians};
 use serde_json::Value;
 use splat_wgpu::{cpu, CameraOf, GaussiansOf, GradientsOf, OutputGradsOf, RenderOptions, RenderOutputOf, Renderer};
-
-fn arr(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().flat_map(|x| if x.is_array() { arr(x) } else { vec![x.as_f64().unwrap()] }).collect()
-}
-fn chunks<const K: usize>(v: &Value) -> Vec<[f64; K]> {
-    arr(v).chunks(K).map(|c| c.try_into().unwrap()).collect()
-}
 
 struct Case {
     name: String,
@@ -43,25 +39,8 @@ fn load() -> Vec<Case> {
         .unwrap()
         .iter()
         .map(|s| {
-            let c = &s["camera"];
-            let w2c = chunks::<4>(&c["w2c"]);
-            let cam = CameraOf::<f64> {
-                w2c: [w2c[0], w2c[1], w2c[2], w2c[3]],
-                fx: c["fx"].as_f64().unwrap(),
-                fy: c["fy"].as_f64().unwrap(),
-                cx: c["cx"].as_f64().unwrap(),
-                cy: c["cy"].as_f64().unwrap(),
-                width: c["width"].as_u64().unwrap() as u32,
-                height: c["height"].as_u64().unwrap() as u32,
-            };
-            let g = GaussiansOf::<f64> {
-                means: chunks(&s["means"]),
-                quats_wxyz: chunks(&s["quats_wxyz"]),
-                scales: chunks(&s["scales"]),
-                opacities: arr(&s["opacities"]),
-                sh: chunks(&s["sh"]),
-                sh_degree: s["sh_degree"].as_u64().unwrap() as u32,
-            };
+            let cam = json_camera(&s["camera"]);
+            let g = json_gaussians(s);
             let bg = arr(&s["background"]);
             let o = RenderOptions {
                 background: [bg[0] as f32, bg[1] as f32, bg[2] as f32],

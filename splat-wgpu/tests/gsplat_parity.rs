@@ -1,15 +1,11 @@
 //! The projection against gsplat 1.5.3's pure-PyTorch reference (fixtures/gsplat/projection.json, float64;
 //! made by scripts/make_gsplat_fixtures.py). The torch reference has a fixed 3.33-sigma extent, so the
 //! comparison runs with `opacity_aware_extent: false`.
-use serde_json::Value;
-use splat_wgpu::{cpu, CameraOf, GaussiansOf, RenderOptions, Renderer};
+mod common;
 
-fn arr(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().flat_map(|x| if x.is_array() { arr(x) } else { vec![x.as_f64().unwrap()] }).collect()
-}
-fn chunks<const K: usize>(v: &Value) -> Vec<[f64; K]> {
-    arr(v).chunks(K).map(|c| c.try_into().unwrap()).collect()
-}
+use common::{arr, chunks, json_camera, json_gaussians};
+use serde_json::Value;
+use splat_wgpu::{cpu, RenderOptions, Renderer};
 
 #[test]
 fn projection_matches_gsplat_torch_reference() {
@@ -19,25 +15,8 @@ fn projection_matches_gsplat_torch_reference() {
     let mut checked = 0;
     let renderer = Renderer::new().unwrap();
     for (si, s) in doc["scenes"].as_array().unwrap().iter().enumerate() {
-        let c = &s["camera"];
-        let w2c = chunks::<4>(&c["w2c"]);
-        let cam = CameraOf::<f64> {
-            w2c: [w2c[0], w2c[1], w2c[2], w2c[3]],
-            fx: c["fx"].as_f64().unwrap(),
-            fy: c["fy"].as_f64().unwrap(),
-            cx: c["cx"].as_f64().unwrap(),
-            cy: c["cy"].as_f64().unwrap(),
-            width: c["width"].as_u64().unwrap() as u32,
-            height: c["height"].as_u64().unwrap() as u32,
-        };
-        let g = GaussiansOf::<f64> {
-            means: chunks(&s["means"]),
-            quats_wxyz: chunks(&s["quats_wxyz"]),
-            scales: chunks(&s["scales"]),
-            opacities: arr(&s["opacities"]),
-            sh: chunks(&s["sh"]),
-            sh_degree: s["sh_degree"].as_u64().unwrap() as u32,
-        };
+        let cam = json_camera(&s["camera"]);
+        let g = json_gaussians(s);
         let gs = &s["gsplat"];
         let radii = chunks::<2>(&gs["radii"]);
         let means2d = chunks::<2>(&gs["means2d"]);

@@ -1,7 +1,9 @@
 //! Small building blocks shared by every box of the network.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::backend::BackendStorage as _;
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor, WithDType};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 /// LayerNorm over the last dimension with an explicit epsilon (DA3 mixes 1e-6 and 1e-5).
 #[derive(Debug, Clone)]
@@ -102,7 +104,6 @@ impl candle_core::CustomOp1 for ParallelGeluErf {
     }
 
     fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
         let candle_core::CpuStorage::F32(data) = storage else { candle_core::bail!("parallel gelu: f32 only") };
         let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("parallel gelu: contiguous input only") };
         let src = &data[start..end];
@@ -147,8 +148,9 @@ mod tests {
     fn fast_convolutions_match_candle() {
         let dev = Device::Cpu;
         for (c_in, c_out, k, stride, pad, h, w) in
-            [(5, 7, 3, 1, 1, 11, 13), (4, 6, 1, 1, 0, 9, 8), (3, 8, 3, 2, 1, 10, 15), (3, 4, 14, 14, 0, 28, 42)]
+            [(5, 7, 3, 1, 1, 11, 13), (16, 7, 3, 1, 1, 11, 13), (4, 6, 1, 1, 0, 9, 8), (20, 6, 1, 1, 0, 9, 8), (3, 8, 3, 2, 1, 10, 15), (3, 4, 14, 14, 0, 28, 42)]
         {
+            // (the first of each stride-1 pair runs im2col, the second the shifted products)
             let x = Tensor::randn(0f32, 1.0, (2, c_in, h, w), &dev).unwrap();
             let conv = Conv2d {
                 weight: Tensor::randn(0f32, 1.0, (c_out, c_in, k, k), &dev).unwrap(),
@@ -222,17 +224,158 @@ mod tests {
         });
     }
 
+    /// Central differences of `sum(conv(x) * probe)` w.r.t. every element of the input, the weight and the bias
+    /// (f64), against one backward through the tracked op with all three as `Var`s. Returns the max abs error of
+    /// each gradient relative to its largest analytic element.
+    fn conv_fd_errors(c_in: usize, c_out: usize, k: usize, s: usize, p: usize, h: usize, w: usize) -> [f64; 3] {
+        let dev = Device::Cpu;
+        let args = [
+            Tensor::randn(0f64, 1.0, (2, c_in, h, w), &dev).unwrap(),
+            Tensor::randn(0f64, 0.5, (c_out, c_in, k, k), &dev).unwrap(),
+            Tensor::randn(0f64, 0.5, c_out, &dev).unwrap(),
+        ];
+        let conv = |a: &[Tensor]| Conv2d::from_tensors(a[1].clone(), Some(a[2].clone()), s, p).unwrap().forward(&a[0]).unwrap();
+        let probe = Tensor::randn(0f64, 1.0, conv(&args).dims(), &dev).unwrap();
+        let loss = |a: &[Tensor]| (conv(a) * &probe).unwrap().sum_all().unwrap();
+        let vars: Vec<Var> = args.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let tracked: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let grads = loss(&tracked).backward().unwrap();
+        let mut errors = [0f64; 3];
+        for (j, err) in errors.iter_mut().enumerate() {
+            let g = grads.get(&tracked[j]).expect("no gradient reached a tracked argument");
+            assert_eq!(g.dims(), args[j].dims());
+            let an = g.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let flat = args[j].flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let scale = an.iter().fold(0f64, |a, g| a.max(g.abs()));
+            let at = |i: usize, d: f64| {
+                let mut v = flat.clone();
+                v[i] += d;
+                let mut a = args.clone();
+                a[j] = Tensor::from_vec(v, args[j].dims(), &dev).unwrap();
+                loss(&a).to_scalar::<f64>().unwrap()
+            };
+            for (i, &g) in an.iter().enumerate() {
+                let fd = (at(i, 1e-4) - at(i, -1e-4)) / 2e-4;
+                *err = err.max((fd - g).abs() / scale);
+            }
+        }
+        errors
+    }
+
+    #[test]
+    fn tracked_conv_gradients_finite_differences() {
+        // stride 1 (k3 p1, k1; im2col below SHIFTED_MIN_CHANNELS input channels, shifted products from
+        // there), stride 2 on an input whose height and width differ in parity (where candle's own backward
+        // mis-shapes the input gradient), and the k = s = 14 patch embedding (with one unused column)
+        for (c_in, c_out, k, s, p, h, w) in [
+            (3, 4, 3, 1, 1, 7, 6),
+            (SHIFTED_MIN_CHANNELS, 4, 3, 1, 1, 7, 6),
+            (3, 5, 1, 1, 0, 5, 6),
+            (SHIFTED_MIN_CHANNELS, 5, 1, 1, 0, 5, 6),
+            (2, 3, 3, 2, 1, 9, 8),
+            (3, 4, 14, 14, 0, 28, 43),
+        ] {
+            let [dx, dw, db] = conv_fd_errors(c_in, c_out, k, s, p, h, w);
+            eprintln!("conv c{c_in} k{k} s{s} p{p} {h}x{w}: FD error dx {dx:.1e}, dw {dw:.1e}, db {db:.1e}");
+            for (what, e) in [("dx", dx), ("dw", dw), ("db", db)] {
+                assert!(e < 1e-9, "conv k{k} s{s} p{p} {h}x{w}: {what} FD error {e:e}");
+            }
+        }
+    }
+
+    #[test]
+    fn conv_backward_computes_what_is_tracked() {
+        let dev = Device::Cpu;
+        let c = SHIFTED_MIN_CHANNELS;
+        let x = Tensor::randn(0f32, 1.0, (2, c, 9, 8), &dev).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, c, 3, 3), &dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, 4, &dev).unwrap()).unwrap();
+        for s in [1, 2] {
+            let conv = Conv2d::from_tensors(w.as_tensor().clone(), Some(b.as_tensor().clone()), s, 1).unwrap();
+            let y = conv.forward(&x).unwrap();
+            // the tracked op computes the same forward as the untracked one
+            let untracked = Conv2d::from_tensors(w.as_tensor().detach(), Some(b.as_tensor().detach()), s, 1).unwrap();
+            assert_eq!(y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), untracked.forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let g = y.sum_all().unwrap().backward().unwrap();
+            assert!(g.get(&x).is_none(), "s{s}: an untracked input got a gradient");
+            assert_eq!(g.get(w.as_tensor()).expect("weight gradient").dims(), w.as_tensor().dims());
+            // d sum / d b_o = number of output pixels
+            let db = g.get(b.as_tensor()).expect("bias gradient").to_vec1::<f32>().unwrap();
+            let pixels = (y.dim(2).unwrap() * y.dim(3).unwrap() * 2) as f32;
+            assert!(db.iter().all(|&d| d == pixels), "s{s}: {db:?}");
+        }
+        // no bias, untracked weight: only the input's gradient
+        let xv = Var::from_tensor(&x).unwrap();
+        let conv = Conv2d::from_tensors(w.as_tensor().detach(), None, 2, 1).unwrap();
+        let g = conv.forward(xv.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        assert_eq!(g.get(xv.as_tensor()).expect("input gradient").dims(), x.dims());
+        assert!(g.get(w.as_tensor()).is_none());
+    }
+
+    /// Tracked f32 conv forward + backward, 256 -> 256 channels, 3x3, 56x56, batch 6 (and candle's conv2d):
+    /// `cargo test --workspace --lib conv_timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn conv_timing() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (6, 256, 56, 56), &dev).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(0f32, 0.02, (256, 256, 3, 3), &dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f32, 0.1, 256, &dev).unwrap()).unwrap();
+        let conv = Conv2d::from_tensors(w.as_tensor().clone(), Some(b.as_tensor().clone()), 1, 1).unwrap();
+        let untracked = Conv2d::from_tensors(w.as_tensor().detach(), Some(b.as_tensor().detach()), 1, 1).unwrap();
+        let plain = x.as_tensor().detach();
+        let seconds = |t: std::time::Instant| t.elapsed().as_secs_f64();
+        for _ in 0..2 {
+            let t = std::time::Instant::now();
+            untracked.forward(&plain).unwrap();
+            let untracked_s = seconds(t);
+            let t = std::time::Instant::now();
+            let y = conv.forward(x.as_tensor()).unwrap();
+            let forward_s = seconds(t);
+            let t = std::time::Instant::now();
+            let g = y.sum_all().unwrap().backward().unwrap();
+            assert!([x.as_tensor(), w.as_tensor(), b.as_tensor()].iter().all(|v| g.get(v).is_some()));
+            let backward_s = seconds(t);
+            // candle's conv2d, the tracked path before this op
+            let t = std::time::Instant::now();
+            let y = conv.forward_candle(x.as_tensor()).unwrap();
+            let candle_forward_s = seconds(t);
+            let t = std::time::Instant::now();
+            y.sum_all().unwrap().backward().unwrap();
+            println!(
+                "f32 conv 6x256x56x56 -> 256, k3: forward untracked {untracked_s:.2}s, tracked {forward_s:.2}s, backward \
+                 {backward_s:.2}s; candle's conv2d: forward {candle_forward_s:.2}s, backward {:.2}s",
+                seconds(t)
+            );
+        }
+    }
+
     fn libm_erf(x: f64) -> f64 {
         candle_core::cpu::erf::erf_f64(x)
     }
 }
 
-/// Elements of one im2col tile (f32): bounds the scratch memory of a convolution.
-const IM2COL_TILE_ELEMS: usize = 8 * 1024 * 1024;
+// ---------------------------------------------------------------------------------------------------------------
+// 2D convolution
 
-/// 2D convolution with PyTorch's weight layout [out, in, k, k]. On the CPU it runs as im2col + one
-/// matrix product per tile of output rows (candle's direct CPU convolution reached ~12 GFLOP/s here,
-/// a third of its matmul); elsewhere it is candle's conv2d.
+/// Bytes of one im2col tile: bounds the scratch memory of a convolution.
+const IM2COL_TILE_BYTES: usize = 32 << 20;
+
+/// Fewest input channels for the shifted-product stride-1 forward: below that its k*k products with an
+/// inner dimension of `c` are memory-bound and im2col's single product is faster (3 -> 64 channels at
+/// 256x256, batch 2: 113 ms im2col vs 198 ms shifted; about even at 16; shifted ahead from 32).
+const SHIFTED_MIN_CHANNELS: usize = 16;
+
+/// 2D convolution with PyTorch's weight layout [out, in, k, k] and an optional bias.
+///
+/// On the CPU (f32 / f64) it is one custom op (`ConvOp`) whether or not the tensors record gradients:
+/// stride 1 with at least [`SHIFTED_MIN_CHANNELS`] input channels runs as k*k accumulated products over
+/// shifted views of the zero-padded input (no unfolded copy), everything else as im2col + one matrix
+/// product per tile of output rows (candle's direct CPU convolution reached ~12 GFLOP/s here, a third of
+/// its matmul). Its backward is hand-written and computes only what is tracked: dX = col2im(Wᵀ·dY),
+/// dW = dY·im2col(X)ᵀ, db = Σ dY. (candle 0.11's conv2d backward takes one output padding for both axes,
+/// so a strided conv on an input whose height and width differ in parity gets a mis-shaped input gradient;
+/// it is also slow on the CPU.) Other devices and dtypes use candle's conv2d (`forward_candle`).
 #[derive(Debug, Clone)]
 pub struct Conv2d {
     weight: Tensor,
@@ -249,10 +392,40 @@ impl Conv2d {
         Ok(Self { weight, bias, kernel, stride, padding })
     }
 
+    /// From a [out, in, k, k] weight and an optional [out] bias.
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, stride: usize, padding: usize) -> Result<Self> {
+        let (_, _, kh, kw) = weight.dims4()?;
+        if kh != kw {
+            bail!("conv2d: square kernels only, got {kh}x{kw}");
+        }
+        Ok(Self { weight, bias, kernel: kh, stride, padding })
+    }
+
     pub fn weight(&self) -> &Tensor {
         &self.weight
     }
 
+    /// `relu(conv(x) + b)`; on the CPU the ReLU is the convolution's epilogue and its mask (`y > 0`, as
+    /// torch's threshold_backward) part of the convolution's backward.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, true)
+    }
+
+    fn forward_with(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        if !(x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)) {
+            let y = self.forward_candle(x)?;
+            return if relu { y.relu() } else { Ok(y) };
+        }
+        let op = ConvOp { stride: self.stride, padding: self.padding, relu };
+        let (x, w) = (x.contiguous()?, self.weight.contiguous()?);
+        match &self.bias {
+            Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
+            None => x.apply_op2(&w, op),
+        }
+    }
+
+    /// candle's conv2d (devices other than the CPU, dtypes other than f32 / f64), with workarounds for its
+    /// backward.
     fn forward_candle(&self, x: &Tensor) -> Result<Tensor> {
         let y = if self.stride == self.kernel && self.padding == 0 && self.kernel > 1 {
             // non-overlapping patches (the ViT patch embedding): one product of the unfolded patches with the
@@ -281,147 +454,435 @@ impl Conv2d {
             None => Ok(y),
         }
     }
-
-    fn forward_im2col(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, c, h, w) = x.dims4()?;
-        let (k, s, p) = (self.kernel, self.stride, self.padding);
-        let ho = (h + 2 * p - k) / s + 1;
-        let wo = (w + 2 * p - k) / s + 1;
-        let c_out = self.weight.dim(0)?;
-        let w2 = self.weight.reshape((c_out, c * k * k))?;
-        let x = x.contiguous()?;
-        let data = x.flatten_all()?.to_vec1::<f32>()?;
-        let rows_per_tile = (IM2COL_TILE_ELEMS / (c * k * k * wo).max(1)).clamp(1, ho);
-        let mut images = Vec::with_capacity(n);
-        for img in data.chunks_exact(c * h * w) {
-            let mut tiles = Vec::new();
-            let mut r0 = 0;
-            while r0 < ho {
-                let rows = rows_per_tile.min(ho - r0);
-                let cols = im2col(img, c, h, w, k, s, p, wo, r0, rows);
-                let cols = Tensor::from_vec(cols, (c * k * k, rows * wo), x.device())?;
-                tiles.push(w2.matmul(&cols)?.reshape((c_out, rows, wo))?);
-                r0 += rows;
-            }
-            images.push(if tiles.len() == 1 { tiles.pop().unwrap() } else { Tensor::cat(&tiles, 1)? });
-        }
-        let y = Tensor::stack(&images, 0)?;
-        match &self.bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
-            None => Ok(y),
-        }
-    }
-}
-
-impl Conv2d {
-    /// Stride-1 convolution as k*k accumulated products over shifted views of the zero-padded input:
-    /// no unfolded copy at all. Outputs are computed on the padded row width and the extra columns
-    /// dropped at the end.
-    fn forward_shifted(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, c, h, w) = x.dims4()?;
-        let (k, p) = (self.kernel, self.padding);
-        let (hp, wp) = (h + 2 * p, w + 2 * p);
-        let (ho, wo) = (hp - k + 1, wp - k + 1);
-        let c_out = self.weight.dim(0)?;
-        use rayon::prelude::*;
-        let weight = self.weight.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let bias = self.bias.as_ref().map(|b| b.to_vec1::<f32>()).transpose()?;
-        let data = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let threads = rayon::current_num_threads();
-        let mut out = Vec::with_capacity(n * c_out * ho * wo);
-        // slack after the last plane: the shifted views of the final row read up to k-1 values past it
-        let mut padded = vec![0f32; c * hp * wp + k];
-        let mut wide = vec![0f32; c_out * ho * wp];
-        for img in data.chunks_exact(c * h * w) {
-            for ci in 0..c {
-                for y in 0..h {
-                    let dst = (ci * hp + y + p) * wp + p;
-                    padded[dst..dst + w].copy_from_slice(&img[(ci * h + y) * w..(ci * h + y + 1) * w]);
-                }
-            }
-            for ky in 0..k {
-                for kx in 0..k {
-                    let first = ky == 0 && kx == 0;
-                    // SAFETY: lhs is the [c_out, c] slice of tap (ky, kx) of the contiguous
-                    // [c_out, c, k, k] weight; rhs is [c, ho*wp] inside `padded` (plus slack);
-                    // dst is the [c_out, ho*wp] buffer `wide`.
-                    unsafe {
-                        gemm::gemm(
-                            c_out, ho * wp, c,
-                            wide.as_mut_ptr(), 1, (ho * wp) as isize, !first,
-                            weight.as_ptr().add(ky * k + kx), (k * k) as isize, (c * k * k) as isize,
-                            padded.as_ptr().add(ky * wp + kx), 1, (hp * wp) as isize,
-                            1.0, 1.0, false, false, false,
-                            gemm::Parallelism::Rayon(threads),
-                        );
-                    }
-                }
-            }
-            // drop the padding columns, adding the bias on the way (one pass instead of a broadcast add)
-            let start = out.len();
-            out.resize(start + c_out * ho * wo, 0.0);
-            out[start..].par_chunks_mut(ho * wo).zip(wide.par_chunks(ho * wp)).enumerate().for_each(|(co, (dst, src))| {
-                let b = bias.as_ref().map_or(0.0, |b| b[co]);
-                for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks_exact(wp)) {
-                    d.iter_mut().zip(&s[..wo]).for_each(|(d, s)| *d = s + b);
-                }
-            });
-        }
-        Tensor::from_vec(out, (n, c_out, ho, wo), x.device())
-    }
 }
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // The fast paths record no gradient; training keeps candle's differentiable op.
-        let tracked = x.track_op() || self.weight.track_op() || self.bias.as_ref().is_some_and(|b| b.track_op());
-        let fast = x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !tracked;
-        match (fast, self.stride) {
-            (true, 1) => self.forward_shifted(x),
-            (true, _) => self.forward_im2col(x),
-            (false, _) => self.forward_candle(x),
-        }
+        self.forward_with(x, false)
     }
 }
 
-/// Unfolds output rows `r0 .. r0 + rows` of one [c, h, w] image into [c*k*k, rows*wo] (zero padding).
+/// The contiguous data of a CPU storage argument of a custom op.
+pub(crate) fn contiguous_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&T::cpu_storage_as_slice(s)?[a..b]),
+        None => bail!("{what}: input is not contiguous"),
+    }
+}
+
+/// A tensor's elements in row-major order.
+pub(crate) fn host_vec<T: WithDType>(t: &Tensor) -> Result<Vec<T>> {
+    t.flatten_all()?.to_vec1::<T>()
+}
+
+pub(crate) fn zero<T: WithDType>() -> T {
+    T::from_f64(0.0)
+}
+
+pub(crate) fn one<T: WithDType>() -> T {
+    T::from_f64(1.0)
+}
+
+/// `dst[m, n] = (accumulate ? dst : 0) + lhs[m, k] · rhs[k, n]` on all rayon threads; `dst` has unit column
+/// stride and row stride `dst_rs`, each operand is given by its (column stride, row stride).
+///
+/// # Safety
+/// Every element addressed through a pointer and its strides lies inside that pointer's buffer, and the
+/// rows of `dst` neither overlap each other nor the operands.
 #[allow(clippy::too_many_arguments)]
-fn im2col(img: &[f32], c: usize, h: usize, w: usize, k: usize, s: usize, p: usize, wo: usize, r0: usize, rows: usize) -> Vec<f32> {
-    use rayon::prelude::*;
-    let n_cols = rows * wo;
-    let mut out = vec![0f32; c * k * k * n_cols];
-    out.par_chunks_mut(k * k * n_cols).enumerate().for_each(|(ci, block)| {
-        let plane = &img[ci * h * w..(ci + 1) * h * w];
+unsafe fn gemm_into<T: WithDType>(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut T,
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: *const T,
+    (lhs_cs, lhs_rs): (usize, usize),
+    rhs: *const T,
+    (rhs_cs, rhs_rs): (usize, usize),
+) {
+    gemm::gemm(
+        m, n, k,
+        dst, 1, dst_rs as isize, accumulate,
+        lhs, lhs_cs as isize, lhs_rs as isize,
+        rhs, rhs_cs as isize, rhs_rs as isize,
+        one::<T>(), one::<T>(), false, false, false,
+        gemm::Parallelism::Rayon(rayon::current_num_threads()),
+    )
+}
+
+/// The convolution as a candle custom op over (x, weight[, bias]), f32 / f64 on the CPU (see [`Conv2d`]).
+struct ConvOp {
+    stride: usize,
+    padding: usize,
+    /// fused ReLU epilogue
+    relu: bool,
+}
+
+/// The arguments (x, weight, bias) of a [`ConvOp`].
+type ConvArgs<'a> = (&'a Tensor, &'a Tensor, Option<&'a Tensor>);
+/// Their gradients, each `None` where that argument is not tracked.
+type ConvGrads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
+
+/// Geometry of one convolution: input [n, c, h, w], weight [co, c, k, k], output [n, co, ho, wo].
+#[derive(Clone, Copy, Debug)]
+struct Geom {
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    co: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geom {
+    fn new(x: &Shape, wt: &Shape, b: Option<&Shape>, s: usize, p: usize) -> Result<Self> {
+        let (n, c, h, w) = x.dims4()?;
+        let (co, ci, kh, kw) = wt.dims4()?;
+        if ci != c || kh != kw || b.is_some_and(|b| b.dims() != [co]) || s == 0 {
+            bail!("conv2d: input {x:?}, weight {wt:?}, bias {b:?}, stride {s} do not fit");
+        }
+        if h + 2 * p < kh || w + 2 * p < kw {
+            bail!("conv2d: {h}x{w} input (padding {p}) is smaller than the {kh}x{kw} kernel");
+        }
+        Ok(Self { n, c, h, w, co, k: kh, s, p, ho: (h + 2 * p - kh) / s + 1, wo: (w + 2 * p - kw) / s + 1 })
+    }
+
+    fn ckk(&self) -> usize {
+        self.c * self.k * self.k
+    }
+
+    fn in_len(&self) -> usize {
+        self.c * self.h * self.w
+    }
+
+    fn out_len(&self) -> usize {
+        self.co * self.ho * self.wo
+    }
+
+    /// Output rows per im2col tile of `T`.
+    fn tile_rows<T>(&self) -> usize {
+        (IM2COL_TILE_BYTES / std::mem::size_of::<T>() / (self.ckk() * self.wo).max(1)).clamp(1, self.ho)
+    }
+
+    /// The tiles `(r0, rows)` of output rows, `tile_rows` at a time.
+    fn tiles(&self, tile_rows: usize) -> impl Iterator<Item = (usize, usize)> {
+        let ho = self.ho;
+        (0..ho).step_by(tile_rows).map(move |r0| (r0, tile_rows.min(ho - r0)))
+    }
+
+    /// The runs of input pixels read by output rows `r0 .. r0 + rows`: `f(col, pix, len)` for every tap
+    /// (ky, kx) and output row whose window meets the image, meaning that column `col + j` of one channel's
+    /// [k*k, rows*wo] unfolded block reads pixel `pix + j*s` of that channel's [h, w] plane, for j < len
+    /// (the other columns read the zero padding).
+    fn runs(&self, r0: usize, rows: usize, mut f: impl FnMut(usize, usize, usize)) {
+        let Geom { h, w, k, s, p, wo, .. } = *self;
         for ky in 0..k {
             for kx in 0..k {
-                let dst = &mut block[(ky * k + kx) * n_cols..(ky * k + kx + 1) * n_cols];
+                // output columns xo with 0 <= xo*s + kx - p < w
+                let lo = p.saturating_sub(kx).div_ceil(s);
+                let hi = (w + p).saturating_sub(kx).div_ceil(s).min(wo);
+                if lo >= hi {
+                    continue;
+                }
                 for r in 0..rows {
                     let iy = ((r0 + r) * s + ky) as isize - p as isize;
                     if iy < 0 || iy >= h as isize {
                         continue;
                     }
-                    let src_row = &plane[iy as usize * w..(iy as usize + 1) * w];
-                    let d = &mut dst[r * wo..(r + 1) * wo];
-                    if s == 1 {
-                        // contiguous run: output columns whose input column lies inside the image
-                        let lo = p.saturating_sub(kx);
-                        let hi = (w + p).saturating_sub(kx).min(wo);
-                        if lo < hi {
-                            d[lo..hi].copy_from_slice(&src_row[lo + kx - p..hi + kx - p]);
-                        }
-                    } else {
-                        for (xo, v) in d.iter_mut().enumerate() {
-                            let ix = (xo * s + kx) as isize - p as isize;
-                            if ix >= 0 && ix < w as isize {
-                                *v = src_row[ix as usize];
-                            }
-                        }
-                    }
+                    let col = (ky * k + kx) * rows * wo + r * wo + lo;
+                    f(col, iy as usize * w + lo * s + kx - p, hi - lo);
                 }
             }
         }
-    });
-    out
+    }
+
+    /// Unfolds output rows `r0 .. r0 + rows` of one [c, h, w] image into `out` = [c*k*k, rows*wo].
+    fn im2col<T: WithDType>(&self, img: &[T], r0: usize, rows: usize, out: &mut [T]) {
+        let (hw, s) = (self.h * self.w, self.s);
+        out.par_chunks_mut(self.k * self.k * rows * self.wo).zip(img.par_chunks(hw)).for_each(|(block, plane)| {
+            block.fill(zero::<T>());
+            self.runs(r0, rows, |col, pix, len| {
+                let dst = &mut block[col..col + len];
+                if s == 1 {
+                    dst.copy_from_slice(&plane[pix..pix + len]);
+                } else {
+                    dst.iter_mut().zip(plane[pix..].iter().step_by(s)).for_each(|(d, &v)| *d = v);
+                }
+            });
+        });
+    }
+
+    /// The adjoint of [`Geom::im2col`]: adds `cols` = [c*k*k, rows*wo] into the [c, h, w] image `dx`.
+    fn col2im_add<T: WithDType>(&self, cols: &[T], r0: usize, rows: usize, dx: &mut [T]) {
+        let s = self.s;
+        dx.par_chunks_mut(self.h * self.w).zip(cols.par_chunks(self.k * self.k * rows * self.wo)).for_each(|(plane, block)| {
+            self.runs(r0, rows, |col, pix, len| {
+                plane[pix..].iter_mut().step_by(s).zip(&block[col..col + len]).for_each(|(d, &v)| *d += v);
+            });
+        });
+    }
+
+    /// Calls `f(image, r0, rows, cols)` for every tile of output rows of every image of `x`, with `cols`
+    /// the tile unfolded by [`Geom::im2col`].
+    fn for_each_unfolded_tile<T: WithDType>(&self, x: &[T], mut f: impl FnMut(usize, usize, usize, &[T])) {
+        let tile_rows = self.tile_rows::<T>();
+        let mut cols = vec![zero::<T>(); self.ckk() * tile_rows * self.wo];
+        for (i, img) in x.chunks_exact(self.in_len()).enumerate() {
+            for (r0, rows) in self.tiles(tile_rows) {
+                let cols = &mut cols[..self.ckk() * rows * self.wo];
+                self.im2col(img, r0, rows, cols);
+                f(i, r0, rows, cols);
+            }
+        }
+    }
+}
+
+impl ConvOp {
+    fn forward<T: WithDType>(&self, g: &Geom, x: &[T], wt: &[T], b: Option<&[T]>) -> Vec<T> {
+        let Geom { c, co, k, ho, wo, .. } = *g;
+        let hw_o = ho * wo;
+        let relu = self.relu;
+        let bias = |ch: usize| b.map_or(zero::<T>(), |b| b[ch]);
+        let finish = move |v: T, bb: T| {
+            let t = v + bb;
+            if !relu || t > zero::<T>() {
+                t
+            } else {
+                zero::<T>()
+            }
+        };
+        let mut y = vec![zero::<T>(); g.n * g.out_len()];
+        if g.s == 1 && c >= SHIFTED_MIN_CHANNELS {
+            // k*k accumulated products over shifted views of the zero-padded image, computed on the padded
+            // row width; the extra columns are dropped by the epilogue
+            let (h, w, p) = (g.h, g.w, g.p);
+            let (hp, wp) = (h + 2 * p, w + 2 * p);
+            // slack after the last plane: the shifted views of the final row read up to k-1 values past it
+            let mut padded = vec![zero::<T>(); c * hp * wp + k];
+            let mut wide = vec![zero::<T>(); co * ho * wp];
+            for (img, yo) in x.chunks_exact(g.in_len()).zip(y.chunks_exact_mut(g.out_len())) {
+                for ci in 0..c {
+                    for r in 0..h {
+                        let dst = (ci * hp + r + p) * wp + p;
+                        padded[dst..dst + w].copy_from_slice(&img[(ci * h + r) * w..(ci * h + r + 1) * w]);
+                    }
+                }
+                for ky in 0..k {
+                    for kx in 0..k {
+                        // SAFETY: lhs is the [co, c] slice of tap (ky, kx) of the contiguous [co, c, k, k]
+                        // weight; rhs is [c, ho*wp] inside `padded` (plus slack); dst is the [co, ho*wp] `wide`.
+                        unsafe {
+                            gemm_into(
+                                (co, ho * wp, c),
+                                wide.as_mut_ptr(), ho * wp, ky + kx > 0,
+                                wt.as_ptr().add(ky * k + kx), (k * k, c * k * k),
+                                padded.as_ptr().add(ky * wp + kx), (1, hp * wp),
+                            );
+                        }
+                    }
+                }
+                yo.par_chunks_mut(hw_o).zip(wide.par_chunks(ho * wp)).enumerate().for_each(|(ch, (dst, src))| {
+                    let bb = bias(ch);
+                    for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks_exact(wp)) {
+                        d.iter_mut().zip(&s[..wo]).for_each(|(d, &s)| *d = finish(s, bb));
+                    }
+                });
+            }
+        } else {
+            let ckk = g.ckk();
+            g.for_each_unfolded_tile(x, |i, r0, rows, cols| {
+                let yo = &mut y[i * g.out_len()..(i + 1) * g.out_len()];
+                // SAFETY: dst = rows r0.. of the [co, ho*wo] output (row stride ho*wo), lhs = the [co, ckk]
+                // weight, rhs = the [ckk, rows*wo] unfolded tile.
+                unsafe {
+                    gemm_into(
+                        (co, rows * wo, ckk),
+                        yo.as_mut_ptr().add(r0 * wo), hw_o, false,
+                        wt.as_ptr(), (1, ckk),
+                        cols.as_ptr(), (1, rows * wo),
+                    );
+                }
+            });
+            y.par_chunks_mut(hw_o).enumerate().for_each(|(i, plane)| {
+                let bb = bias(i % co);
+                plane.iter_mut().for_each(|v| *v = finish(*v, bb));
+            });
+        }
+        y
+    }
+
+    fn cpu_fwd_t<T: WithDType>(
+        &self,
+        (s1, l1): (&CpuStorage, &Layout),
+        (s2, l2): (&CpuStorage, &Layout),
+        b: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = Geom::new(l1.shape(), l2.shape(), b.map(|(_, l)| l.shape()), self.stride, self.padding)?;
+        let x = contiguous_slice::<T>(s1, l1, "conv2d")?;
+        let wt = contiguous_slice::<T>(s2, l2, "conv2d")?;
+        let b = b.map(|(s, l)| contiguous_slice::<T>(s, l, "conv2d")).transpose()?;
+        let y = self.forward(&g, x, wt, b);
+        Ok((T::to_cpu_storage_owned(y), Shape::from((g.n, g.co, g.ho, g.wo))))
+    }
+
+    fn cpu_fwd_any(
+        &self,
+        x: (&CpuStorage, &Layout),
+        w: (&CpuStorage, &Layout),
+        b: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dt = x.0.dtype();
+        if w.0.dtype() != dt || b.is_some_and(|(s, _)| s.dtype() != dt) {
+            bail!("conv2d: dtypes differ ({dt:?}, {:?}, {:?})", w.0.dtype(), b.map(|(s, _)| s.dtype()));
+        }
+        match dt {
+            DType::F32 => self.cpu_fwd_t::<f32>(x, w, b),
+            DType::F64 => self.cpu_fwd_t::<f64>(x, w, b),
+            dt => bail!("conv2d: unsupported dtype {dt:?}"),
+        }
+    }
+
+    fn bwd_t<T: WithDType>(&self, (x_t, w_t, b_t): ConvArgs, res: &Tensor, grad: &Tensor) -> Result<ConvGrads> {
+        let g = Geom::new(x_t.shape(), w_t.shape(), b_t.map(|b| b.shape()), self.stride, self.padding)?;
+        let (ckk, hw_o, wo) = (g.ckk(), g.ho * g.wo, g.wo);
+        let dev = x_t.device();
+        // dL/d(pre-activation): the ReLU passes where its output is > 0 (torch's threshold_backward)
+        let mut gm = host_vec::<T>(grad)?;
+        if self.relu {
+            let y = host_vec::<T>(res)?;
+            gm.par_iter_mut().zip(y.par_iter()).for_each(|(gv, &yv)| {
+                if yv.partial_cmp(&zero::<T>()) != Some(std::cmp::Ordering::Greater) {
+                    *gv = zero::<T>();
+                }
+            });
+        }
+
+        let db = match b_t {
+            Some(b) if b.track_op() => {
+                let db: Vec<T> = (0..g.co)
+                    .into_par_iter()
+                    .map(|ch| {
+                        gm.chunks_exact(g.out_len())
+                            .flat_map(|img| &img[ch * hw_o..(ch + 1) * hw_o])
+                            .fold(zero::<T>(), |a, &v| a + v)
+                    })
+                    .collect();
+                Some(Tensor::from_vec(db, g.co, dev)?)
+            }
+            _ => None,
+        };
+
+        let dx = if x_t.track_op() {
+            let wt = host_vec::<T>(w_t)?;
+            let tile_rows = g.tile_rows::<T>();
+            let mut dx = vec![zero::<T>(); g.n * g.in_len()];
+            let mut dcols = vec![zero::<T>(); ckk * tile_rows * wo];
+            for (gi, dxi) in gm.chunks_exact(g.out_len()).zip(dx.chunks_exact_mut(g.in_len())) {
+                for (r0, rows) in g.tiles(tile_rows) {
+                    let nc = rows * wo;
+                    // SAFETY: dst = the [ckk, nc] tile buffer, lhs = Wᵀ read from the [co, ckk] weight with
+                    // swapped strides, rhs = columns r0*wo.. of the [co, ho*wo] gradient (row stride ho*wo).
+                    unsafe {
+                        gemm_into(
+                            (ckk, nc, g.co),
+                            dcols.as_mut_ptr(), nc, false,
+                            wt.as_ptr(), (ckk, 1),
+                            gi.as_ptr().add(r0 * wo), (1, hw_o),
+                        );
+                    }
+                    g.col2im_add(&dcols[..ckk * nc], r0, rows, dxi);
+                }
+            }
+            Some(Tensor::from_vec(dx, x_t.shape(), dev)?)
+        } else {
+            None
+        };
+
+        let dw = if w_t.track_op() {
+            let x = host_vec::<T>(x_t)?;
+            let mut dw = vec![zero::<T>(); g.co * ckk];
+            g.for_each_unfolded_tile(&x, |i, r0, rows, cols| {
+                // SAFETY: dst = the [co, ckk] weight gradient (accumulated), lhs = columns r0*wo.. of image i's
+                // [co, ho*wo] gradient, rhs = the transposed [ckk, rows*wo] tile.
+                unsafe {
+                    gemm_into(
+                        (g.co, ckk, rows * wo),
+                        dw.as_mut_ptr(), ckk, true,
+                        gm.as_ptr().add(i * g.out_len() + r0 * wo), (1, hw_o),
+                        cols.as_ptr(), (rows * wo, 1),
+                    );
+                }
+            });
+            Some(Tensor::from_vec(dw, w_t.shape(), dev)?)
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
+    }
+
+    fn bwd_any(&self, args: ConvArgs, res: &Tensor, grad: &Tensor) -> Result<ConvGrads> {
+        match args.0.dtype() {
+            DType::F32 => self.bwd_t::<f32>(args, res, grad),
+            DType::F64 => self.bwd_t::<f64>(args, res, grad),
+            dt => bail!("conv2d: unsupported dtype {dt:?}"),
+        }
+    }
+
+    fn op_name(&self) -> &'static str {
+        if self.relu {
+            "conv2d-relu"
+        } else {
+            "conv2d"
+        }
+    }
+}
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        self.op_name()
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.cpu_fwd_any((s1, l1), (s2, l2), None)
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = self.bwd_any((x, w, None), res, grad)?;
+        Ok((dx, dw))
+    }
+}
+
+impl CustomOp3 for ConvOp {
+    fn name(&self) -> &'static str {
+        self.op_name()
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.cpu_fwd_any((s1, l1), (s2, l2), Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<ConvGrads> {
+        self.bwd_any((x, w, Some(b)), res, grad)
+    }
 }
 
 /// Transposed convolution with stride == kernel and no padding (the DPT x4 / x2 resize layers), weight

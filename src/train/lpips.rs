@@ -11,10 +11,10 @@
 //!
 //! Every op on the image path is differentiable w.r.t. the images, with hand-written backwards where candle's are
 //! missing or wrong (STACK.md §5):
-//! - [`conv2d_bias_relu`]: conv + bias + ReLU as one custom op (im2col + gemm forward; backward Wᵀ·dY folded back
-//!   by col2im, plus dW / db when those are tracked). candle's conv2d backward takes its output padding from the
-//!   height only, so a strided conv on an input whose width and height differ modulo the stride gets a wrongly
-//!   shaped gradient; it also always computes the kernel gradient. The ReLU mask is `y > 0`, like torch.
+//! - conv + bias + ReLU: the network's [`Conv2d`] with its fused ReLU ([`Conv2d::forward_relu`]), whose CPU op has
+//!   its own backward (candle's conv2d backward mis-shapes the gradient of a strided conv on an input whose width
+//!   and height differ modulo the stride, and always computes the kernel gradient). The ReLU mask is `y > 0`, like
+//!   torch.
 //! - [`max_pool2d`]: max-pool with argmax routing (ties go to the first maximum in row-major window order, as torch's
 //!   CPU kernel does); candle's max_pool2d backward scales the gradient by 1/k².
 //! - [`normalize_channels`]: the unit normalisation with its analytic backward, finite where a feature vector is
@@ -27,9 +27,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use candle_core::backend::BackendStorage as _;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor, WithDType};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
+
+use crate::model::ops::{contiguous_slice, host_vec, one, zero, Conv2d};
 
 /// Environment variable naming the folder with `alex.safetensors` / `vgg.safetensors`.
 pub const WEIGHTS_ENV: &str = "NODRIFT3R_LPIPS_DIR";
@@ -42,9 +44,6 @@ pub const SHIFT: [f32; 3] = [-0.030, -0.088, -0.188];
 pub const SCALE: [f32; 3] = [0.458, 0.448, 0.450];
 /// `lpips.normalize_tensor`'s eps.
 pub const NORM_EPS: f64 = 1e-10;
-
-/// Elements of one im2col tile (bounds the unfolded copy for large images).
-const TILE_ELEMS: usize = 1 << 22;
 
 /// Where the weights are looked for: `$NODRIFT3R_LPIPS_DIR` if set, else `$XDG_CACHE_HOME/nodrift3r/lpips`
 /// (an absolute `XDG_CACHE_HOME` only, as the XDG spec says), else `~/.cache/nodrift3r/lpips`.
@@ -167,7 +166,8 @@ impl LpipsNet {
 
 #[derive(Debug, Clone)]
 enum Layer {
-    Conv { weight: Tensor, bias: Tensor, stride: usize, pad: usize, tap: bool },
+    /// conv + bias + ReLU; `tap`: one of the five LPIPS layers
+    Conv { conv: Conv2d, tap: bool },
     Pool { k: usize, stride: usize },
 }
 
@@ -187,13 +187,9 @@ impl Lpips {
         let mut layers = Vec::new();
         for st in net.plan() {
             layers.push(match *st {
-                Stage::Conv { name, c_in, c_out, k, stride, pad, tap } => Layer::Conv {
-                    weight: vb.get((c_out, c_in, k, k), &format!("{name}.weight"))?,
-                    bias: vb.get(c_out, &format!("{name}.bias"))?,
-                    stride,
-                    pad,
-                    tap,
-                },
+                Stage::Conv { name, c_in, c_out, k, stride, pad, tap } => {
+                    Layer::Conv { conv: Conv2d::new(vb.pp(name), c_in, c_out, k, stride, pad, true)?, tap }
+                }
                 Stage::Pool { k, stride } => Layer::Pool { k, stride },
             });
         }
@@ -246,8 +242,8 @@ impl Lpips {
         let mut taps = Vec::with_capacity(5);
         for layer in &self.layers {
             h = match layer {
-                Layer::Conv { weight, bias, stride, pad, tap } => {
-                    let y = conv2d_bias_relu(&h, weight, bias, *stride, *pad)?;
+                Layer::Conv { conv, tap } => {
+                    let y = conv.forward_relu(&h)?;
                     if *tap {
                         taps.push(y.clone());
                     }
@@ -291,29 +287,6 @@ impl Lpips {
 // ---------------------------------------------------------------------------------------------------------------
 // custom ops
 
-fn contiguous_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&T::cpu_storage_as_slice(s)?[a..b]),
-        None => bail!("lpips {what}: input is not contiguous"),
-    }
-}
-
-fn host_vec<T: WithDType>(t: &Tensor) -> Result<Vec<T>> {
-    t.flatten_all()?.to_vec1::<T>()
-}
-
-fn zero<T: WithDType>() -> T {
-    T::from_f64(0.0)
-}
-
-fn one<T: WithDType>() -> T {
-    T::from_f64(1.0)
-}
-
-fn par() -> gemm::Parallelism {
-    gemm::Parallelism::Rayon(rayon::current_num_threads())
-}
-
 /// Max-pool 2D (no padding, floor mode), differentiable with argmax routing. `x`: [N, C, H, W].
 pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize) -> Result<Tensor> {
     x.contiguous()?.apply_op1(MaxPool2d { k: kernel, s: stride })
@@ -354,7 +327,7 @@ impl MaxPool2d {
     fn fwd<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (n, c, h, w) = l.shape().dims4()?;
         let (ho, wo) = self.out_hw(h, w)?;
-        let x = contiguous_slice::<T>(s, l, "max_pool2d")?;
+        let x = contiguous_slice::<T>(s, l, "lpips max_pool2d")?;
         let mut out = vec![zero::<T>(); n * c * ho * wo];
         out.par_chunks_mut(ho * wo).zip(x.par_chunks(h * w)).for_each(|(o, plane)| {
             for oy in 0..ho {
@@ -431,7 +404,7 @@ impl NormalizeChannels {
 
     fn fwd<T: WithDType>(s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (n, c, h, w) = l.shape().dims4()?;
-        let x = contiguous_slice::<T>(s, l, "normalize")?;
+        let x = contiguous_slice::<T>(s, l, "lpips normalize")?;
         let hw = h * w;
         let norms = Self::norms(x, n, c, hw);
         let eps = T::from_f64(NORM_EPS);
@@ -502,308 +475,6 @@ impl CustomOp1 for NormalizeChannels {
             DType::F64 => Self::bwd_t::<f64>(arg, grad)?,
             dt => bail!("lpips normalize: unsupported dtype {dt:?}"),
         }))
-    }
-}
-
-/// `relu(conv2d(x, w, padding, stride) + b)` with torch's weight layout [out, in, k, k]; x: [N, C, H, W].
-/// Differentiable w.r.t. x, and w.r.t. w and b when those are tracked.
-pub fn conv2d_bias_relu(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, ConvBiasRelu { stride, padding })
-}
-
-struct ConvBiasRelu {
-    stride: usize,
-    padding: usize,
-}
-
-/// Geometry of one convolution.
-#[derive(Clone, Copy)]
-struct Geom {
-    n: usize,
-    c: usize,
-    h: usize,
-    w: usize,
-    co: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-    ho: usize,
-    wo: usize,
-}
-
-impl Geom {
-    fn new(x: &Shape, wt: &Shape, b: &Shape, s: usize, p: usize) -> Result<Self> {
-        let (n, c, h, w) = x.dims4()?;
-        let (co, ci, kh, kw) = wt.dims4()?;
-        if ci != c || kh != kw || b.dims() != [co] || s == 0 {
-            bail!("lpips conv: input {x:?}, weight {wt:?}, bias {b:?}, stride {s} do not fit");
-        }
-        if h + 2 * p < kh || w + 2 * p < kw {
-            bail!("lpips conv: {h}x{w} input (padding {p}) is smaller than the {kh}x{kw} kernel");
-        }
-        Ok(Self { n, c, h, w, co, k: kh, s, p, ho: (h + 2 * p - kh) / s + 1, wo: (w + 2 * p - kw) / s + 1 })
-    }
-
-    fn ckk(&self) -> usize {
-        self.c * self.k * self.k
-    }
-
-    fn rows_per_tile(&self) -> usize {
-        (TILE_ELEMS / (self.ckk() * self.wo).max(1)).clamp(1, self.ho)
-    }
-
-    /// Unfolds output rows `r0 .. r0 + rows` of one [c, h, w] image into `out` = [c*k*k, rows*wo].
-    fn im2col<T: WithDType>(&self, img: &[T], r0: usize, rows: usize, out: &mut [T]) {
-        let Geom { h, w, k, s, p, wo, .. } = *self;
-        let n_cols = rows * wo;
-        out.par_chunks_mut(k * k * n_cols).enumerate().for_each(|(ci, block)| {
-            block.fill(zero::<T>());
-            let plane = &img[ci * h * w..(ci + 1) * h * w];
-            for ky in 0..k {
-                for kx in 0..k {
-                    let dst = &mut block[(ky * k + kx) * n_cols..(ky * k + kx + 1) * n_cols];
-                    for r in 0..rows {
-                        let iy = ((r0 + r) * s + ky) as isize - p as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                        let d = &mut dst[r * wo..(r + 1) * wo];
-                        if s == 1 {
-                            // one contiguous run: the output columns whose input column lies inside the image
-                            let (lo, hi) = (p.saturating_sub(kx), (w + p).saturating_sub(kx).min(wo));
-                            if lo < hi {
-                                d[lo..hi].copy_from_slice(&src[lo + kx - p..hi + kx - p]);
-                            }
-                            continue;
-                        }
-                        for (xo, v) in d.iter_mut().enumerate() {
-                            let ix = (xo * s + kx) as isize - p as isize;
-                            if ix >= 0 && ix < w as isize {
-                                *v = src[ix as usize];
-                            }
-                        }
-                    }
-                }
-            }
-        });
-    }
-
-    /// The adjoint of [`Geom::im2col`]: adds `cols` = [c*k*k, rows*wo] into the [c, h, w] image `dx`.
-    fn col2im_add<T: WithDType>(&self, cols: &[T], r0: usize, rows: usize, dx: &mut [T]) {
-        let Geom { h, w, k, s, p, wo, .. } = *self;
-        let n_cols = rows * wo;
-        dx.par_chunks_mut(h * w).zip(cols.par_chunks(k * k * n_cols)).for_each(|(plane, block)| {
-            for ky in 0..k {
-                for kx in 0..k {
-                    let src = &block[(ky * k + kx) * n_cols..(ky * k + kx + 1) * n_cols];
-                    for r in 0..rows {
-                        let iy = ((r0 + r) * s + ky) as isize - p as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        let dst = &mut plane[iy as usize * w..(iy as usize + 1) * w];
-                        let sr = &src[r * wo..(r + 1) * wo];
-                        if s == 1 {
-                            let (lo, hi) = (p.saturating_sub(kx), (w + p).saturating_sub(kx).min(wo));
-                            if lo < hi {
-                                for (d, &v) in dst[lo + kx - p..hi + kx - p].iter_mut().zip(&sr[lo..hi]) {
-                                    *d += v;
-                                }
-                            }
-                            continue;
-                        }
-                        for (xo, &v) in sr.iter().enumerate() {
-                            let ix = (xo * s + kx) as isize - p as isize;
-                            if ix >= 0 && ix < w as isize {
-                                dst[ix as usize] += v;
-                            }
-                        }
-                    }
-                }
-            }
-        });
-    }
-}
-
-impl ConvBiasRelu {
-    fn fwd<T: WithDType>(
-        &self,
-        (s1, l1): (&CpuStorage, &Layout),
-        (s2, l2): (&CpuStorage, &Layout),
-        (s3, l3): (&CpuStorage, &Layout),
-    ) -> Result<(CpuStorage, Shape)> {
-        let g = Geom::new(l1.shape(), l2.shape(), l3.shape(), self.stride, self.padding)?;
-        let x = contiguous_slice::<T>(s1, l1, "conv")?;
-        let wt = contiguous_slice::<T>(s2, l2, "conv")?;
-        let b = contiguous_slice::<T>(s3, l3, "conv")?;
-        let (ckk, hw_o) = (g.ckk(), g.ho * g.wo);
-        let tile = g.rows_per_tile();
-        let mut y = vec![zero::<T>(); g.n * g.co * hw_o];
-        let mut cols = vec![zero::<T>(); ckk * tile * g.wo];
-        for (img, yo) in x.chunks_exact(g.c * g.h * g.w).zip(y.chunks_exact_mut(g.co * hw_o)) {
-            let mut r0 = 0;
-            while r0 < g.ho {
-                let rows = tile.min(g.ho - r0);
-                let nc = rows * g.wo;
-                g.im2col(img, r0, rows, &mut cols[..ckk * nc]);
-                // SAFETY: dst = rows r0.. of the [co, ho*wo] output (row stride ho*wo), lhs = the [co, ckk] weight,
-                // rhs = the [ckk, nc] unfolded tile; all in bounds of their buffers.
-                unsafe {
-                    gemm::gemm(
-                        g.co, nc, ckk,
-                        yo.as_mut_ptr().add(r0 * g.wo), 1, hw_o as isize, false,
-                        wt.as_ptr(), 1, ckk as isize,
-                        cols.as_ptr(), 1, nc as isize,
-                        zero::<T>(), one::<T>(), false, false, false, par(),
-                    );
-                }
-                r0 += rows;
-            }
-        }
-        y.par_chunks_mut(hw_o).enumerate().for_each(|(i, plane)| {
-            let bb = b[i % g.co];
-            for v in plane.iter_mut() {
-                let t = *v + bb;
-                *v = if t > zero::<T>() { t } else { zero::<T>() };
-            }
-        });
-        Ok((T::to_cpu_storage_owned(y), Shape::from((g.n, g.co, g.ho, g.wo))))
-    }
-
-    #[allow(clippy::type_complexity)]
-    fn bwd_t<T: WithDType>(
-        &self,
-        x_t: &Tensor,
-        w_t: &Tensor,
-        b_t: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let g = Geom::new(x_t.shape(), w_t.shape(), b_t.shape(), self.stride, self.padding)?;
-        let (ckk, hw_o) = (g.ckk(), g.ho * g.wo);
-        let tile = g.rows_per_tile();
-        let y = host_vec::<T>(res)?;
-        // dL/d(pre-activation): the ReLU passes where its output is > 0 (torch's threshold_backward)
-        let mut gm = host_vec::<T>(grad)?;
-        gm.par_iter_mut().zip(y.par_iter()).for_each(|(gv, &yv)| {
-            if yv.partial_cmp(&zero::<T>()) != Some(std::cmp::Ordering::Greater) {
-                *gv = zero::<T>();
-            }
-        });
-        drop(y);
-        let dev = x_t.device();
-
-        let db = if b_t.track_op() {
-            let mut db = vec![zero::<T>(); g.co];
-            for img in gm.chunks_exact(g.co * hw_o) {
-                for (d, plane) in db.iter_mut().zip(img.chunks_exact(hw_o)) {
-                    *d += plane.iter().fold(zero::<T>(), |a, &v| a + v);
-                }
-            }
-            Some(Tensor::from_vec(db, g.co, dev)?)
-        } else {
-            None
-        };
-
-        let dx = if x_t.track_op() {
-            let wt = host_vec::<T>(w_t)?;
-            let mut dx = vec![zero::<T>(); g.n * g.c * g.h * g.w];
-            let mut dcols = vec![zero::<T>(); ckk * tile * g.wo];
-            for (gi, dxi) in gm.chunks_exact(g.co * hw_o).zip(dx.chunks_exact_mut(g.c * g.h * g.w)) {
-                let mut r0 = 0;
-                while r0 < g.ho {
-                    let rows = tile.min(g.ho - r0);
-                    let nc = rows * g.wo;
-                    // SAFETY: dst = the [ckk, nc] tile buffer, lhs = Wᵀ read from the [co, ckk] weight with
-                    // swapped strides, rhs = columns r0*wo.. of the [co, ho*wo] gradient (row stride ho*wo).
-                    unsafe {
-                        gemm::gemm(
-                            ckk, nc, g.co,
-                            dcols.as_mut_ptr(), 1, nc as isize, false,
-                            wt.as_ptr(), ckk as isize, 1,
-                            gi.as_ptr().add(r0 * g.wo), 1, hw_o as isize,
-                            zero::<T>(), one::<T>(), false, false, false, par(),
-                        );
-                    }
-                    g.col2im_add(&dcols[..ckk * nc], r0, rows, dxi);
-                    r0 += rows;
-                }
-            }
-            Some(Tensor::from_vec(dx, x_t.shape(), dev)?)
-        } else {
-            None
-        };
-
-        let dw = if w_t.track_op() {
-            let x = host_vec::<T>(x_t)?;
-            let mut dw = vec![zero::<T>(); g.co * ckk];
-            let mut cols = vec![zero::<T>(); ckk * tile * g.wo];
-            for (img, gi) in x.chunks_exact(g.c * g.h * g.w).zip(gm.chunks_exact(g.co * hw_o)) {
-                let mut r0 = 0;
-                while r0 < g.ho {
-                    let rows = tile.min(g.ho - r0);
-                    let nc = rows * g.wo;
-                    g.im2col(img, r0, rows, &mut cols[..ckk * nc]);
-                    // SAFETY: dst = the [co, ckk] weight gradient (accumulated), lhs = columns r0*wo.. of the
-                    // gradient, rhs = the transposed [ckk, nc] tile.
-                    unsafe {
-                        gemm::gemm(
-                            g.co, ckk, nc,
-                            dw.as_mut_ptr(), 1, ckk as isize, true,
-                            gi.as_ptr().add(r0 * g.wo), 1, hw_o as isize,
-                            cols.as_ptr(), nc as isize, 1,
-                            one::<T>(), one::<T>(), false, false, false, par(),
-                        );
-                    }
-                    r0 += rows;
-                }
-            }
-            Some(Tensor::from_vec(dw, w_t.shape(), dev)?)
-        } else {
-            None
-        };
-        Ok((dx, dw, db))
-    }
-}
-
-impl CustomOp3 for ConvBiasRelu {
-    fn name(&self) -> &'static str {
-        "lpips-conv2d-bias-relu"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        if s1.dtype() != s2.dtype() || s1.dtype() != s3.dtype() {
-            bail!("lpips conv: dtypes differ ({:?}, {:?}, {:?})", s1.dtype(), s2.dtype(), s3.dtype());
-        }
-        match s1.dtype() {
-            DType::F32 => self.fwd::<f32>((s1, l1), (s2, l2), (s3, l3)),
-            DType::F64 => self.fwd::<f64>((s1, l1), (s2, l2), (s3, l3)),
-            dt => bail!("lpips conv: unsupported dtype {dt:?}"),
-        }
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        match x.dtype() {
-            DType::F32 => self.bwd_t::<f32>(x, w, b, res, grad),
-            DType::F64 => self.bwd_t::<f64>(x, w, b, res, grad),
-            dt => bail!("lpips conv: unsupported dtype {dt:?}"),
-        }
     }
 }
 
@@ -952,6 +623,11 @@ mod tests {
         let sum = |g: &candle_core::backprop::GradStore| vec_of(g.get(x.as_tensor()).unwrap()).iter().sum::<f64>();
         assert_eq!(sum(&g_o), 4.0);
         assert!((sum(&g_c) - 4.0).abs() > 1.0, "candle's max_pool2d backward was fixed: {}", sum(&g_c));
+    }
+
+    /// An LPIPS conv layer: [`Conv2d::forward_relu`].
+    fn conv2d_bias_relu(x: &Tensor, w: &Tensor, b: &Tensor, s: usize, p: usize) -> Result<Tensor> {
+        Conv2d::from_tensors(w.clone(), Some(b.clone()), s, p)?.forward_relu(x)
     }
 
     fn reference_conv(x: &Tensor, w: &Tensor, b: &Tensor, s: usize, p: usize) -> Tensor {

@@ -1,6 +1,7 @@
-//! Random test scenes shared by the integration tests.
+//! Random test scenes and the JSON fixture readers shared by the integration tests.
 #![allow(dead_code)]
-use splat_wgpu::{sh_coeffs, Camera, Gaussians, OutputGradsOf, Real};
+use serde_json::Value;
+use splat_wgpu::{sh_coeffs, Camera, CameraOf, Gaussians, GaussiansOf, OutputGradsOf, Real};
 
 /// Small deterministic generator (SplitMix64) so the tests need no extra crates.
 pub struct Rng(u64);
@@ -96,4 +97,40 @@ pub fn out_grads<T: Real>(rng: &mut Rng, npix: usize) -> OutputGradsOf<T> {
         go.depth[i] = T::from_f64(rng.uni(-0.3, 0.3) as f64);
     }
     go
+}
+
+/// All numbers of a (nested) JSON array, flattened.
+pub fn arr(v: &Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().flat_map(|x| if x.is_array() { arr(x) } else { vec![x.as_f64().unwrap()] }).collect()
+}
+
+/// A (nested) JSON array as rows of K numbers.
+pub fn chunks<const K: usize>(v: &Value) -> Vec<[f64; K]> {
+    arr(v).chunks(K).map(|c| c.try_into().unwrap()).collect()
+}
+
+/// A fixture camera: `{w2c: 4x4, fx, fy, cx, cy, width, height}`.
+pub fn json_camera(c: &Value) -> CameraOf<f64> {
+    let w2c = chunks::<4>(&c["w2c"]);
+    CameraOf::<f64> {
+        w2c: [w2c[0], w2c[1], w2c[2], w2c[3]],
+        fx: c["fx"].as_f64().unwrap(),
+        fy: c["fy"].as_f64().unwrap(),
+        cx: c["cx"].as_f64().unwrap(),
+        cy: c["cy"].as_f64().unwrap(),
+        width: c["width"].as_u64().unwrap() as u32,
+        height: c["height"].as_u64().unwrap() as u32,
+    }
+}
+
+/// A fixture scene's Gaussians: `{means, quats_wxyz, scales, opacities, sh, sh_degree}`.
+pub fn json_gaussians(s: &Value) -> GaussiansOf<f64> {
+    GaussiansOf::<f64> {
+        means: chunks(&s["means"]),
+        quats_wxyz: chunks(&s["quats_wxyz"]),
+        scales: chunks(&s["scales"]),
+        opacities: arr(&s["opacities"]),
+        sh: chunks(&s["sh"]),
+        sh_degree: s["sh_degree"].as_u64().unwrap() as u32,
+    }
 }

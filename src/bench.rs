@@ -99,7 +99,7 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
     net.gs_head = Some(HeadConfig { kind: HeadKind::GsDpt, output_dim: crate::model::rgc::fresh_head_output_dim(&rgc), ..net.head.clone() });
     net.gs_adapter = None;
     net.rgc = Some(rgc);
-    let (backend, _vars) = crate::weights::Trainable::new(RandomWeights::new(0, 0.02));
+    let (backend, vars) = crate::weights::Trainable::new(RandomWeights::new(0, 0.02));
     let model = Da3Model::new(backend.var_builder(candle_core::DType::F32, &device), &ModelConfig::Single(net))?;
     let lpips = crate::train::lpips::Lpips::load_default(crate::train::lpips::Net::Vgg, &device).ok();
     if lpips.is_none() {
@@ -120,7 +120,7 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
         let t = Instant::now();
         let terms = objective.evaluate(&model, &Clip { images: &images, target_rgb: &target, gt_pose: None, gt_rays: None }, &Default::default())?;
         let tb = Instant::now();
-        let grads = terms.total.backward()?;
+        let grads = crate::model::checkpoint::backward(&terms.total, &vars.vars())?;
         let backward = tb.elapsed();
         drop(grads);
         let row = TrainStepRow { views: s, resolution: side, stages: terms.timings, backward, total: t.elapsed(), peak_rss_bytes: peak_rss_bytes() };

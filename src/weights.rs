@@ -285,6 +285,9 @@ impl TrainableVars {
     pub fn len(&self) -> usize {
         self.0.lock().unwrap().len()
     }
+    pub fn vars(&self) -> Vec<candle_core::Var> {
+        self.0.lock().unwrap().values().cloned().collect()
+    }
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

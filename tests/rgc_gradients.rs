@@ -8,6 +8,7 @@ mod common;
 
 use candle_core::{DType, Device, Tensor};
 use nodrift3r::model::lifting::{camera_tensors, rays_from_cameras};
+use nodrift3r::model::checkpoint::backward;
 use nodrift3r::model::net::Da3Model;
 use nodrift3r::model::rgc_init::init_checkpoint;
 use nodrift3r::train::losses::LossWeights;
@@ -127,7 +128,7 @@ const SAMPLED: &[(&str, &str)] = &[
 fn end_to_end_gradients_equal_finite_differences() {
     let s = setup(DType::F64);
     let (loss, intrinsics) = objective(&s, RasterBackend::CpuF64, &RenderIntrinsics::Predicted);
-    let grads = loss.backward().unwrap();
+    let grads = backward(&loss, &s.vars.vars()).unwrap();
     // the step differentiates with the intrinsics as constants (the rasterizer has no intrinsics gradient), so the
     // finite differences hold them at this step's values
     let fixed = RenderIntrinsics::Fixed(intrinsics);
@@ -188,8 +189,8 @@ fn end_to_end_gradients_equal_finite_differences() {
 fn f32_fast_paths_agree_with_f64_gradients() {
     let s64 = setup(DType::F64);
     let s32 = setup(DType::F32);
-    let g64 = objective(&s64, RasterBackend::CpuF64, &RenderIntrinsics::Predicted).0.backward().unwrap();
-    let g32 = objective(&s32, RasterBackend::CpuF32, &RenderIntrinsics::Predicted).0.backward().unwrap();
+    let g64 = backward(&objective(&s64, RasterBackend::CpuF64, &RenderIntrinsics::Predicted).0, &s64.vars.vars()).unwrap();
+    let g32 = backward(&objective(&s32, RasterBackend::CpuF32, &RenderIntrinsics::Predicted).0, &s32.vars.vars()).unwrap();
     let mut worst = (0f64, String::new());
     for (name, v64) in s64.vars.named() {
         let Some(a) = g64.get(v64.as_tensor()) else { continue };

@@ -4,6 +4,7 @@
 pub mod attention;
 pub mod backbone;
 pub mod block;
+pub mod checkpoint;
 pub mod camera;
 pub mod dpt;
 pub mod gs_adapter;

@@ -1,6 +1,7 @@
 //! One evaluation of the paper's objective on a clip (§3.2): run the RGC model, render the context views from the
 //! cameras the camera head predicts (decoded as tensors, so the RGB loss reaches the camera decoder as well as the
-//! rays, depth and Gaussian head), and add the weighted terms. `loss.backward()` on the result trains every box.
+//! rays, depth and Gaussian head), and add the weighted terms. `model::checkpoint::backward(&loss, params)` on the
+//! result (it adds the gradients of the checkpointed heads) trains every box.
 
 use std::time::{Duration, Instant};
 

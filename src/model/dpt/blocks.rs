@@ -400,23 +400,33 @@ where
     Ok((merged, trace))
 }
 
-/// The frame of every head forward: checks the 4 feature levels, then runs `f(chunk, geometry, (first view, views),
-/// trace)` on chunks of `cfg.chunk_size` views and concatenates each output field (and the traces) along the views.
-pub(super) fn run_chunked<F>(
+/// One chunk of a head forward: (views of the chunk, geometry, (first view, views), trace) -> output fields.
+pub(super) type ChunkFn = std::sync::Arc<dyn Fn(&[Tensor], &ImageGeom, (usize, usize), &mut Option<Trace>) -> anyhow::Result<Vec<Tensor>> + Send + Sync>;
+
+/// The frame of every head forward: checks the 4 feature levels, then runs `f` on chunks of `cfg.chunk_size` views
+/// and concatenates each output field (and the traces) along the views. When the features record a graph (training),
+/// each view is a checkpointed chunk: its full-resolution maps are recomputed in the backward instead of kept, so a
+/// training step holds one view's head activations at a time.
+pub(super) fn run_chunked(
     cfg: &DptConfig,
     feats: &[Tensor],
     (ph, pw, h, w): (usize, usize, usize, usize),
     traced: bool,
-    mut f: F,
-) -> anyhow::Result<(Vec<Tensor>, Option<Trace>)>
-where
-    F: FnMut(&[Tensor], &ImageGeom, (usize, usize), &mut Option<Trace>) -> anyhow::Result<Vec<Tensor>>,
-{
+    f: ChunkFn,
+) -> anyhow::Result<(Vec<Tensor>, Option<Trace>)> {
     let n = check_feats(feats, cfg.dim_in)?;
     let g = ImageGeom::new(ph, pw, h, w, cfg.patch_size)?;
-    chunked(n, cfg.chunk_size, |s0, len| {
+    let recompute = !traced && feats[0].track_op() && feats[0].device().is_cpu();
+    let chunk = if recompute { 1 } else { cfg.chunk_size };
+    chunked(n, chunk, |s0, len| {
+        let views = narrow_all(feats, s0, len)?;
+        if recompute {
+            let f = f.clone();
+            let piece: crate::model::checkpoint::Piece = std::sync::Arc::new(move |ins: &[Tensor]| f(ins, &g, (s0, len), &mut None));
+            return Ok((crate::model::checkpoint::checkpoint(&views, piece)?, None));
+        }
         let mut trace = traced.then(Trace::new);
-        let o = f(&narrow_all(feats, s0, len)?, &g, (s0, len), &mut trace)?;
+        let o = f(&views, &g, (s0, len), &mut trace)?;
         Ok((o, trace))
     })
 }

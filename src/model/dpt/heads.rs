@@ -1,5 +1,7 @@
 //! The three DPT heads of DA3: `DualDpt` (depth + ray map), `Dpt` (depth + sky) and `GsDpt` (raw Gaussians).
 
+use std::sync::Arc;
+
 use anyhow::{bail, ensure, Context};
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
@@ -108,7 +110,8 @@ impl DualDpt {
         w: usize,
         traced: bool,
     ) -> anyhow::Result<(DualDptOutput, Option<Trace>)> {
-        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, |chunk, g, _, trace| self.forward_chunk(chunk, g, trace))?;
+        let head = self.clone();
+        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, _, trace| head.forward_chunk(chunk, g, trace)))?;
         let mut it = o.into_iter();
         let mut next = || it.next().context("DualDPT: missing output field");
         let out = DualDptOutput { depth: next()?, depth_conf: next()?, ray: next()?, ray_conf: next()? };
@@ -209,12 +212,13 @@ impl Dpt {
         w: usize,
         traced: bool,
     ) -> anyhow::Result<(DptOutput, Option<Trace>)> {
-        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, |chunk, g, _, trace| {
-            let m = full_resolution_neck(&self.stages, &self.main, &self.output_conv1, chunk, g, self.cfg.upsample, trace)?;
-            let depth = channel(&self.output_conv2.forward(&m)?, 0)?.exp()?;
-            let sky = channel(&self.sky_output_conv2.forward(&m)?, 0)?.relu()?;
+        let head = self.clone();
+        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, _, trace| {
+            let m = full_resolution_neck(&head.stages, &head.main, &head.output_conv1, chunk, g, head.cfg.upsample, trace)?;
+            let depth = channel(&head.output_conv2.forward(&m)?, 0)?.exp()?;
+            let sky = channel(&head.sky_output_conv2.forward(&m)?, 0)?.relu()?;
             Ok(vec![depth, sky])
-        })?;
+        }))?;
         let [depth, sky]: [Tensor; 2] = o.try_into().map_err(|_| anyhow::anyhow!("DPT: wrong output count"))?;
         Ok((DptOutput { depth, sky }, trace))
     }
@@ -291,16 +295,17 @@ impl GsDpt {
         if dims != [n, 3, h, w] {
             bail!("GSDPT images have shape {dims:?}, expected [{n}, 3, {h}, {w}]");
         }
-        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, |chunk, g, (s0, len), trace| {
-            let m = full_resolution_neck(&self.stages, &self.main, &self.output_conv1, chunk, g, self.cfg.upsample, trace)?;
-            let m = (m + self.merge_images(&images.narrow(0, s0, len)?)?)?;
+        let (head, images) = (self.clone(), images.clone());
+        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, (s0, len), trace| {
+            let m = full_resolution_neck(&head.stages, &head.main, &head.output_conv1, chunk, g, head.cfg.upsample, trace)?;
+            let m = (m + head.merge_images(&images.narrow(0, s0, len)?)?)?;
             let m = add_pos_embed(&m, g.h, g.w)?;
-            let logits = self.output_conv2.forward(&m)?.permute((0, 2, 3, 1))?;
-            let c = self.cfg.output_dim;
+            let logits = head.output_conv2.forward(&m)?.permute((0, 2, 3, 1))?;
+            let c = head.cfg.output_dim;
             let raw = logits.narrow(3, 0, c - 1)?.contiguous()?;
             let conf = candle_nn::ops::sigmoid(&logits.narrow(3, c - 1, 1)?.squeeze(3)?)?;
             Ok(vec![raw, conf])
-        })?;
+        }))?;
         let [raw_gs, raw_gs_conf]: [Tensor; 2] = o.try_into().map_err(|_| anyhow::anyhow!("GSDPT: wrong output count"))?;
         Ok((GsDptOutput { raw_gs, raw_gs_conf }, trace))
     }

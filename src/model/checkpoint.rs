@@ -1,0 +1,177 @@
+//! Activation checkpointing: a piece of the network whose intermediate tensors are not kept for the backward but
+//! recomputed there. The forward runs the piece and keeps only its outputs; the backward runs it again with a graph
+//! on the saved inputs and back-propagates the incoming gradients through that graph.
+//!
+//! Candle's custom ops return gradients for their tensor arguments only, so the gradients of the parameters the
+//! piece uses are collected in a per-thread sink and added by [`backward`], the training code's replacement for
+//! `loss.backward()`.
+
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use candle_core::{backprop::GradStore, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, TensorId, Var};
+
+/// A recomputable piece: inputs to outputs.
+pub type Piece = Arc<dyn Fn(&[Tensor]) -> anyhow::Result<Vec<Tensor>> + Send + Sync>;
+
+thread_local! {
+    /// Parameter gradients produced inside checkpointed pieces during the running backward.
+    static SINK: RefCell<HashMap<TensorId, Tensor>> = RefCell::new(HashMap::new());
+}
+
+/// `loss.backward()` plus the parameter gradients of every checkpointed piece on the way. `params` are the
+/// trainable variables (the sink is keyed by tensor id, the store needs the tensors).
+pub fn backward(loss: &Tensor, params: &[Var]) -> Result<GradStore> {
+    SINK.with(|s| s.borrow_mut().clear());
+    let mut grads = loss.backward()?;
+    let sunk = SINK.with(|s| std::mem::take(&mut *s.borrow_mut()));
+    for p in params {
+        if let Some(g) = sunk.get(&p.id()) {
+            let total = match grads.get(p.as_tensor()) {
+                Some(existing) => (existing + g)?,
+                None => g.clone(),
+            };
+            grads.insert(p.as_tensor(), total);
+        }
+    }
+    Ok(grads)
+}
+
+/// Runs `piece` on `inputs`; when anything is tracked, its intermediates are recomputed in the backward instead of
+/// kept. Inputs and outputs are any number of tensors of one dtype.
+pub fn checkpoint(inputs: &[Tensor], piece: Piece) -> anyhow::Result<Vec<Tensor>> {
+    // the forward runs on detached inputs: the piece's own graph (through its parameters) is dropped with it
+    let detached: Vec<Tensor> = inputs.iter().map(|t| t.detach()).collect();
+    let outputs: Vec<Tensor> = piece(&detached)?.iter().map(|t| t.detach()).collect();
+    let packed_in = pack(inputs)?;
+    let packed_out = pack(&outputs)?;
+    let op = Recompute {
+        piece,
+        in_shapes: inputs.iter().map(|t| t.shape().clone()).collect(),
+        out_shapes: outputs.iter().map(|t| t.shape().clone()).collect(),
+        packed_out: packed_out.clone(),
+    };
+    let out = packed_in.apply_op1_arc(Arc::new(Box::new(op)))?;
+    Ok(unpack(&out, &outputs.iter().map(|t| t.shape().clone()).collect::<Vec<_>>())?)
+}
+
+fn pack(ts: &[Tensor]) -> Result<Tensor> {
+    let flat: Vec<Tensor> = ts.iter().map(|t| t.flatten_all()).collect::<Result<_>>()?;
+    Tensor::cat(&flat, 0)
+}
+
+fn unpack(packed: &Tensor, shapes: &[Shape]) -> Result<Vec<Tensor>> {
+    let mut off = 0;
+    shapes
+        .iter()
+        .map(|s| {
+            let n = s.elem_count();
+            let t = packed.narrow(0, off, n)?.reshape(s.clone());
+            off += n;
+            t
+        })
+        .collect()
+}
+
+struct Recompute {
+    piece: Piece,
+    in_shapes: Vec<Shape>,
+    out_shapes: Vec<Shape>,
+    /// the forward's outputs, handed back by `cpu_fwd`
+    packed_out: Tensor,
+}
+
+impl CustomOp1 for Recompute {
+    fn name(&self) -> &'static str {
+        "checkpoint"
+    }
+
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (storage, layout) = self.packed_out.storage_and_layout();
+        let candle_core::Storage::Cpu(cpu) = &*storage else { candle_core::bail!("checkpoint: CPU tensors only") };
+        if !(layout.is_contiguous() && layout.start_offset() == 0) {
+            candle_core::bail!("checkpoint: packed outputs must be contiguous");
+        }
+        Ok((cpu.clone(), self.packed_out.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let inputs: Vec<Var> = unpack(&arg.detach(), &self.in_shapes)?.iter().map(Var::from_tensor).collect::<Result<_>>()?;
+        let tensors: Vec<Tensor> = inputs.iter().map(|v| v.as_tensor().clone()).collect();
+        let outputs = (self.piece)(&tensors).map_err(|e| candle_core::Error::Msg(format!("checkpoint recompute: {e:#}")))?;
+        let grads_out = unpack(&grad_res.detach(), &self.out_shapes)?;
+        let mut inner: Option<Tensor> = None;
+        for (o, g) in outputs.iter().zip(&grads_out) {
+            if !o.track_op() {
+                continue;
+            }
+            let term = (o * g)?.sum_all()?;
+            inner = Some(match inner {
+                Some(acc) => (acc + term)?,
+                None => term,
+            });
+        }
+        let Some(inner) = inner else { return Ok(None) };
+        let mut grads = inner.backward()?;
+        let g_inputs: Vec<Tensor> = inputs
+            .iter()
+            .zip(&self.in_shapes)
+            .map(|(v, s)| match grads.remove(v.as_tensor()) {
+                Some(g) => Ok(g),
+                None => Tensor::zeros(s.clone(), arg.dtype(), arg.device()),
+            })
+            .collect::<Result<_>>()?;
+        // everything else the recompute reached is a parameter of the piece
+        SINK.with(|sink| -> Result<()> {
+            let mut sink = sink.borrow_mut();
+            for id in grads.get_ids().copied().collect::<Vec<_>>() {
+                let g = grads.get_id(id).expect("listed id").clone();
+                let total = match sink.remove(&id) {
+                    Some(prev) => (prev + g)?,
+                    None => g,
+                };
+                sink.insert(id, total);
+            }
+            Ok(())
+        })?;
+        Ok(Some(pack(&g_inputs)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    /// A checkpointed piece gives the same values and the same gradients (inputs and captured parameters) as the
+    /// piece run directly.
+    #[test]
+    fn recomputed_gradients_equal_direct_ones() {
+        let dev = Device::Cpu;
+        let w = Var::from_tensor(&Tensor::randn(0f64, 1.0, (4, 3), &dev).unwrap()).unwrap();
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (5, 4), &dev).unwrap()).unwrap();
+        let y = Var::from_tensor(&Tensor::randn(0f64, 1.0, 3, &dev).unwrap()).unwrap();
+        let wt = w.as_tensor().clone();
+        let piece: Piece = Arc::new(move |ins: &[Tensor]| {
+            let h = ins[0].matmul(&wt)?.tanh()?;
+            Ok(vec![h.broadcast_mul(&ins[1])?, h.sum_all()?])
+        });
+        let loss = |outs: &[Tensor]| (outs[0].sqr().unwrap().sum_all().unwrap() + (&outs[1] * 0.3).unwrap()).unwrap();
+        let direct = piece(&[x.as_tensor().clone(), y.as_tensor().clone()]).unwrap();
+        let ck = checkpoint(&[x.as_tensor().clone(), y.as_tensor().clone()], piece.clone()).unwrap();
+        let (l1, l2) = (loss(&direct), loss(&ck));
+        assert!((l1.to_scalar::<f64>().unwrap() - l2.to_scalar::<f64>().unwrap()).abs() < 1e-12);
+        let g1 = l1.backward().unwrap();
+        let params = [w.clone(), x.clone(), y.clone()];
+        let g2 = backward(&l2, &params).unwrap();
+        for v in &params {
+            let a = g1.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let b = g2.get(v.as_tensor()).expect("gradient lost through the checkpoint").flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            for (p, q) in a.iter().zip(&b) {
+                assert!((p - q).abs() < 1e-12, "{p} vs {q}");
+            }
+        }
+        assert_eq!(ck[0].dtype(), DType::F64);
+    }
+}

@@ -187,10 +187,10 @@ impl Backbone {
             let rope = starts_at(self.cfg.rope_start, i);
             if is_global(&self.cfg, i) {
                 let joint = x.reshape((1, s * (np + 1), d))?;
-                let out = blk.forward(&joint, rope.then_some(&rope_global))?;
+                let out = run_block(blk, &joint, rope.then_some(&rope_global))?;
                 x = out.reshape((s, np + 1, d))?;
             } else {
-                x = blk.forward(&x, rope.then_some(&rope_local))?;
+                x = run_block(blk, &x, rope.then_some(&rope_local))?;
                 local_x = x.clone();
             }
             trace.record(&format!("bb.block{i}"), &x.unsqueeze(0)?);
@@ -226,6 +226,19 @@ impl Backbone {
         }
         Ok(BackboneOutput { layers, reference_view })
     }
+}
+
+/// One transformer block. While training (the input records a graph) the block is checkpointed: only its input is
+/// kept and its activations are recomputed in the backward, which takes a training step's backbone memory from
+/// ~56 token-sized tensors per block to one.
+fn run_block(blk: &Block, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
+    if !(x.track_op() && x.device().is_cpu()) {
+        return blk.forward(x, rope);
+    }
+    let (blk, rope) = (blk.clone(), rope.cloned());
+    let piece: crate::model::checkpoint::Piece = std::sync::Arc::new(move |ins: &[Tensor]| Ok(vec![blk.forward(&ins[0], rope.as_ref())?]));
+    let mut out = crate::model::checkpoint::checkpoint(std::slice::from_ref(x), piece).map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
+    Ok(out.remove(0))
 }
 
 /// [b, 0, 1, .., b-1, b+1, ..]: the reference view first, the others in their order.

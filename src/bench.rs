@@ -25,6 +25,14 @@ fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
+/// VmRSS of this process now (Linux).
+pub fn rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 /// VmHWM of this process (Linux).
 pub fn peak_rss_bytes() -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -83,6 +91,8 @@ pub struct TrainStepRow {
     pub stages: Vec<(&'static str, Duration)>,
     pub backward: Duration,
     pub total: Duration,
+    /// resident memory once the forward (with its graph) is built
+    pub rss_after_forward: Option<u64>,
     pub peak_rss_bytes: Option<u64>,
 }
 
@@ -119,11 +129,12 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
         let images = target.permute((0, 3, 1, 2))?.affine(4.0, -2.0)?.contiguous()?;
         let t = Instant::now();
         let terms = objective.evaluate(&model, &Clip { images: &images, target_rgb: &target, gt_pose: None, gt_rays: None }, &Default::default())?;
+        let after_forward = rss_bytes();
         let tb = Instant::now();
         let grads = crate::model::checkpoint::backward(&terms.total, &vars.vars())?;
         let backward = tb.elapsed();
         drop(grads);
-        let row = TrainStepRow { views: s, resolution: side, stages: terms.timings, backward, total: t.elapsed(), peak_rss_bytes: peak_rss_bytes() };
+        let row = TrainStepRow { views: s, resolution: side, stages: terms.timings, backward, total: t.elapsed(), rss_after_forward: after_forward, peak_rss_bytes: peak_rss_bytes() };
         eprintln!("{}", format_train_row(preset_name, &row));
         rows.push(row);
     }
@@ -133,13 +144,18 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
 pub fn format_train_row(preset_name: &str, r: &TrainStepRow) -> String {
     let stages: Vec<String> = r.stages.iter().map(|(n, d)| format!("{n} {:.2}s", d.as_secs_f64())).collect();
     format!(
-        "{preset_name} RGC training step, {} views x {}x{}: total {:.2}s ({}, backward {:.2}s), peak RSS {}",
+        "{preset_name} RGC training step, {} views x {}x{}: total {:.2}s ({}, backward {:.2}s), RSS after forward {}, peak RSS {}",
         r.views,
         r.resolution,
         r.resolution,
         r.total.as_secs_f64(),
         stages.join(", "),
         r.backward.as_secs_f64(),
-        r.peak_rss_bytes.map(|b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)).unwrap_or_else(|| "n/a".into())
+        gib(r.rss_after_forward),
+        gib(r.peak_rss_bytes)
     )
+}
+
+fn gib(b: Option<u64>) -> String {
+    b.map(|b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)).unwrap_or_else(|| "n/a".into())
 }

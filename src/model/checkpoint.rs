@@ -118,7 +118,9 @@ impl CustomOp1 for Recompute {
             .iter()
             .zip(&self.in_shapes)
             .map(|(v, s)| match grads.remove(v.as_tensor()) {
-                Some(g) => Ok(g),
+                // candle's gradients can carry a graph (an operand of their op is tracked): detached, they do not
+                // keep the recomputed activations alive
+                Some(g) => Ok(g.detach()),
                 None => Tensor::zeros(s.clone(), arg.dtype(), arg.device()),
             })
             .collect::<Result<_>>()?;
@@ -126,7 +128,7 @@ impl CustomOp1 for Recompute {
         SINK.with(|sink| -> Result<()> {
             let mut sink = sink.borrow_mut();
             for id in grads.get_ids().copied().collect::<Vec<_>>() {
-                let g = grads.get_id(id).expect("listed id").clone();
+                let g = grads.get_id(id).expect("listed id").detach();
                 let total = match sink.remove(&id) {
                     Some(prev) => (prev + g)?,
                     None => g,

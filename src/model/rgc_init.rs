@@ -87,9 +87,12 @@ pub fn init_checkpoint(model: &str, out: &Path, sh_degree: usize, seed: u64) -> 
         }
     };
     cfg_json["rgc"] = json!({"sh_degree": rgc.sh_degree, "colour_residual": rgc.colour_residual, "skip_channels": rgc.skip_channels});
+    // everything is built before the first file is written; the config goes last, so a folder without it is
+    // never taken for a model
+    let config_text = serde_json::to_string_pretty(&cfg_json)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     write_atomically(&out.join("model.safetensors"), |p| Ok(candle_core::safetensors::save(&tensors, p)?))?;
-    write_atomically(&out.join("config.json"), |p| Ok(std::fs::write(p, serde_json::to_string_pretty(&cfg_json)?)?))?;
+    write_atomically(&out.join("config.json"), |p| Ok(std::fs::write(p, &config_text)?))?;
     Ok(RgcInit { rgc, copied, initialised })
 }
 

@@ -128,7 +128,7 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
         let target = Tensor::rand(0f32, 1.0, (s, side, side, 3), &device)?;
         let images = target.permute((0, 3, 1, 2))?.affine(4.0, -2.0)?.contiguous()?;
         let t = Instant::now();
-        let terms = objective.evaluate(&model, &Clip { images: &images, target_rgb: &target, gt_pose: None, gt_rays: None }, &Default::default())?;
+        let terms = objective.evaluate(&model, &Clip { images: &images, target_rgb: &target, gt_pose: None, gt_rays: None, targets: None }, &Default::default())?;
         let after_forward = rss_bytes();
         let tb = Instant::now();
         let grads = crate::model::checkpoint::backward(&terms.total, &vars.vars())?;

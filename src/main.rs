@@ -25,6 +25,218 @@ enum Command {
     Bench(BenchArgs),
     /// Turn a DA3 checkpoint into a Raymap-Guided Coupling (RGC) checkpoint: Gaussians lifted from rays and depth.
     RgcInit(RgcInitArgs),
+    /// Write a synthetic scene with exact cameras (a textured room rendered along a camera path) as cameras.json + PNGs.
+    Synthesize(SynthesizeArgs),
+    /// Fine-tune a DA3 or RGC model with the paper's objective and viewpoint schedule on posed scenes.
+    Finetune(FinetuneArgs),
+}
+
+#[derive(Args)]
+struct SynthesizeArgs {
+    /// Output scene folder.
+    #[arg(short, long)]
+    output: PathBuf,
+    #[arg(long, default_value_t = 128)]
+    frames: usize,
+    /// WIDTHxHEIGHT
+    #[arg(long, default_value = "224x224")]
+    size: String,
+    /// forward | orbit | drift
+    #[arg(long, default_value = "forward")]
+    path: String,
+    /// Horizontal field of view in degrees.
+    #[arg(long, default_value_t = 70.0)]
+    fov: f64,
+    /// Photo that textures the room.
+    #[arg(long, default_value = "fixtures/examples/view_0.jpg")]
+    texture: PathBuf,
+    /// Gaussians across the room's width.
+    #[arg(long, default_value_t = 160)]
+    density: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn synthesize(a: SynthesizeArgs) -> Result<()> {
+    let (w, h) = a
+        .size
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)))
+        .with_context(|| format!("--size `{}`: expected WIDTHxHEIGHT", a.size))?;
+    anyhow::ensure!(a.density >= 4, "--density must be at least 4");
+    let spec = nodrift3r::data::synthetic::SyntheticSpec {
+        frames: a.frames,
+        width: w,
+        height: h,
+        path: a.path.parse()?,
+        fov_deg: a.fov,
+        texture: a.texture,
+        resolution: a.density,
+        seed: a.seed,
+    };
+    let cams = nodrift3r::data::synthetic::generate(&spec, &a.output)?;
+    eprintln!("wrote {} frames of {w}x{h} and cameras.json", cams.cameras.len());
+    println!("{}", a.output.display());
+    Ok(())
+}
+
+#[derive(Args)]
+struct FinetuneArgs {
+    /// DA3 any-view model or RGC model: a folder (config.json + model.safetensors) or an HF repo id. A DA3 model is
+    /// first turned into an RGC model under OUT/init/.
+    #[arg(long)]
+    model: String,
+    /// Scene folders (COLMAP, transforms.json, cameras.json, RealEstate10K .txt), folders of scenes, or list files.
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Output folder: log.jsonl, curves.png, val/, checkpoints/, model/.
+    #[arg(short, long)]
+    output: PathBuf,
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    /// Context views per clip: N, or MIN-MAX drawn per step.
+    #[arg(long, default_value = "6")]
+    views: String,
+    /// Held-out target views per clip (frames between the context views), rendered from their true cameras.
+    #[arg(long, default_value_t = 2)]
+    targets: usize,
+    /// Training resolution (the longest side, as `reconstruct --process-res`).
+    #[arg(long, default_value_t = 224)]
+    res: usize,
+    /// upper_bound_resize | upper_bound_crop | lower_bound_resize | lower_bound_crop
+    #[arg(long, default_value = "upper_bound_resize")]
+    resize: String,
+    /// Learning rate of the heads.
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    /// The backbone's learning rate as a fraction of --lr.
+    #[arg(long, default_value_t = 0.1)]
+    backbone_lr_scale: f64,
+    #[arg(long, default_value_t = 0.05)]
+    weight_decay: f64,
+    /// Linear warm-up steps (default: 5% of --steps).
+    #[arg(long)]
+    warmup: Option<usize>,
+    /// Final learning rate of the cosine, as a fraction of the peak.
+    #[arg(long, default_value_t = 0.01)]
+    final_lr: f64,
+    /// Global gradient-norm clip (0: off).
+    #[arg(long, default_value_t = 1.0)]
+    clip_grad: f64,
+    /// Clips per optimizer step (gradient accumulation).
+    #[arg(long, default_value_t = 1)]
+    accumulate: usize,
+    /// backbone | heads | none
+    #[arg(long, default_value = "none")]
+    freeze: String,
+    #[arg(long, default_value_t = 1.0)]
+    mse_weight: f64,
+    #[arg(long, default_value_t = 0.05)]
+    lpips_weight: f64,
+    #[arg(long, default_value_t = 0.5)]
+    cam_weight: f64,
+    #[arg(long, default_value_t = 1.0)]
+    ray_weight: f64,
+    /// LPIPS backbone: vgg | alex
+    #[arg(long, default_value = "vgg")]
+    lpips_net: String,
+    /// Turn off the overlap curriculum (the interval is --g-max throughout).
+    #[arg(long)]
+    no_curriculum: bool,
+    /// Turn off the short-interval replay of the second half.
+    #[arg(long)]
+    no_replay: bool,
+    /// Largest curriculum interval.
+    #[arg(long, default_value_t = 15)]
+    g_max: usize,
+    /// DINOv2 checkpoint (HF layout folder or repo id) for the overlap scores; default: facebook/dinov2-small.
+    #[arg(long)]
+    overlap_model: Option<String>,
+    #[arg(long, default_value_t = 500)]
+    save_every: usize,
+    /// Checkpoints kept.
+    #[arg(long, default_value_t = 3)]
+    keep: usize,
+    /// Validation image every N steps (0: only at the end).
+    #[arg(long, default_value_t = 100)]
+    val_every: usize,
+    /// Rasterizer: auto (GPU adapter, else CPU) | gpu | cpu
+    #[arg(long, default_value = "auto")]
+    renderer: String,
+    /// SH degree of a new Gaussian head.
+    #[arg(long, default_value_t = 0)]
+    sh_degree: usize,
+    /// Continue the run in OUT from its newest checkpoint.
+    #[arg(long)]
+    resume: bool,
+    #[arg(long)]
+    threads: Option<usize>,
+    /// cpu, or cuda[:N] when built with the `cuda` feature.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn finetune(a: FinetuneArgs) -> Result<()> {
+    use nodrift3r::train::finetune::{prepare, run, FinetuneConfig};
+    set_threads(a.threads)?;
+    let device: ComputeDevice = a.device.parse()?;
+    let schedule = nodrift3r::train::viewpoints::ViewpointSchedule {
+        curriculum: !a.no_curriculum,
+        replay: !a.no_replay,
+        g_max: a.g_max,
+        ..Default::default()
+    };
+    anyhow::ensure!(a.g_max >= 1, "--g-max must be at least 1");
+    anyhow::ensure!(a.res >= 14, "--res must be at least 14");
+    let weights = nodrift3r::train::losses::LossWeights { mse: a.mse_weight, lpips: a.lpips_weight, cam: a.cam_weight, ray: a.ray_weight };
+    anyhow::ensure!(
+        [weights.mse, weights.lpips, weights.cam, weights.ray].iter().all(|w| w.is_finite() && *w >= 0.0),
+        "loss weights must be finite and non-negative"
+    );
+    let cfg = FinetuneConfig {
+        model: a.model,
+        data: a.data,
+        out: a.output,
+        steps: a.steps,
+        views: a.views.parse()?,
+        targets: a.targets,
+        res: a.res,
+        resize: a.resize.parse()?,
+        lr: a.lr,
+        backbone_lr_scale: a.backbone_lr_scale,
+        weight_decay: a.weight_decay,
+        warmup: a.warmup.unwrap_or(a.steps / 20),
+        final_lr_factor: a.final_lr,
+        clip_grad: (a.clip_grad > 0.0).then_some(a.clip_grad),
+        accumulate: a.accumulate,
+        freeze: a.freeze.parse()?,
+        weights,
+        lpips_net: a.lpips_net.parse()?,
+        schedule,
+        overlap_model: a.overlap_model,
+        save_every: a.save_every,
+        keep_checkpoints: a.keep,
+        val_every: a.val_every,
+        renderer: a.renderer.parse()?,
+        sh_degree: a.sh_degree,
+        seed: a.seed,
+        resume: a.resume,
+        device: device.candle()?,
+    };
+    if cfg.out.exists() && !cfg.out.is_dir() {
+        anyhow::bail!("output {} exists and is not a directory", cfg.out.display());
+    }
+    let (scenes, oracle) = prepare(&cfg)?;
+    let frames: usize = scenes.iter().map(|s| s.frames.len()).sum();
+    eprintln!("dataset: {} scene(s), {frames} frames", scenes.len());
+    let summary = run(&cfg, &scenes, oracle.as_ref())?;
+    if let Some(r) = &summary.last {
+        eprintln!("last step {}: loss {:.5}, context PSNR {:.2} dB", r.step + 1, r.loss, r.psnr);
+    }
+    println!("{}", summary.model_dir.display());
+    Ok(())
 }
 
 #[derive(Args)]
@@ -248,6 +460,8 @@ fn main() {
         Command::Render(a) => render(a),
         Command::Bench(a) => bench(a),
         Command::RgcInit(a) => rgc_init(a),
+        Command::Finetune(a) => finetune(a),
+        Command::Synthesize(a) => synthesize(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -74,7 +74,7 @@ fn objective(s: &Setup, backend: RasterBackend, intrinsics: &RenderIntrinsics) -
         renderer: SplatRenderer { backend, options: RenderOptions::default(), width: W, height: H },
         lpips: Some(lpips(s.images.dtype())),
     };
-    let clip = Clip { images: &s.images, target_rgb: &s.target_rgb, gt_pose: Some(&s.gt_pose), gt_rays: Some(&s.gt_rays) };
+    let clip = Clip { images: &s.images, target_rgb: &s.target_rgb, gt_pose: Some(&s.gt_pose), gt_rays: Some(&s.gt_rays), targets: None };
     let terms = objective.evaluate(&s.model, &clip, intrinsics).unwrap();
     assert!(terms.lpips.is_some() && terms.cam.is_some() && terms.ray.is_some(), "every term takes part");
     (terms.total, terms.intrinsics)

@@ -115,6 +115,13 @@ const VGG: [Stage; 17] = [
     conv("net.slice5.28", 512, 512, 3, 1, 1, true),
 ];
 
+impl std::str::FromStr for LpipsNet {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        Self::ALL.into_iter().find(|n| n.name() == s).ok_or_else(|| anyhow::anyhow!("unknown LPIPS network `{s}` (alex | vgg)"))
+    }
+}
+
 impl LpipsNet {
     pub const ALL: [LpipsNet; 2] = [LpipsNet::Alex, LpipsNet::Vgg];
 

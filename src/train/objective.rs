@@ -25,6 +25,20 @@ pub struct Clip<'a> {
     pub gt_pose: Option<&'a Tensor>,
     /// Ground-truth ray maps [V, h, w, 6] at the ray head's resolution (ray loss).
     pub gt_rays: Option<&'a Tensor>,
+    /// Held-out views of the clip, rendered from their ground-truth cameras (RGB loss).
+    pub targets: Option<Targets<'a>>,
+}
+
+/// Views the model does not see, with cameras in the clip's normalised first-view frame.
+#[derive(Clone, Copy)]
+pub struct Targets<'a> {
+    /// [T, H, W, 3] in [0, 1]
+    pub rgb: &'a Tensor,
+    /// [T, 3, 4]
+    pub w2c: &'a Tensor,
+    pub intrinsics: &'a [Intrinsics],
+    /// ground-truth context w2c [V, 3, 4]: the predicted context cameras' spread over theirs sets the targets' scale
+    pub context_w2c: &'a Tensor,
 }
 
 /// The loss terms of one evaluation (scalars on the graph) and where the time went.
@@ -34,8 +48,14 @@ pub struct LossTerms {
     pub lpips: Option<Tensor>,
     pub cam: Option<Tensor>,
     pub ray: Option<Tensor>,
-    /// the intrinsics the views were rendered with
+    /// the intrinsics the views were rendered with (context views, then targets)
     pub intrinsics: Vec<Intrinsics>,
+    /// the rendered views [V + T, H, W, 3] (context views from predicted cameras, then targets), detached
+    pub rendered: Tensor,
+    /// how many of `rendered` are context views
+    pub context_views: usize,
+    /// the scale applied to the targets' translations (predicted over true context-camera spread)
+    pub target_scale: Option<f64>,
     /// model stages, then "render" and "losses"
     pub timings: Vec<(&'static str, Duration)>,
 }
@@ -79,18 +99,35 @@ impl Objective {
             RenderIntrinsics::Predicted => intrinsics_of(&k)?,
             RenderIntrinsics::Fixed(given) => given.clone(),
         };
+        let mut w2c = w2c.to_dtype(packed.dtype())?;
+        let mut target_rgb = clip.target_rgb.clone();
+        let mut intrinsics = intrinsics;
+        let mut target_scale = None;
+        if let Some(tg) = &clip.targets {
+            // The model's frame is the first context view's, as is the targets'; its scale is the model's own
+            // until the camera loss has pulled it to the normalised one, so the targets' translations follow the
+            // predicted context cameras' spread (a constant of the step).
+            let s = spread(&w2c)? / spread(tg.context_w2c)?.max(1e-9);
+            let s = if s.is_finite() && s > 0.0 { s } else { 1.0 };
+            let rot = tg.w2c.narrow(2, 0, 3)?;
+            let t = (tg.w2c.narrow(2, 3, 1)? * s)?;
+            w2c = Tensor::cat(&[w2c, Tensor::cat(&[rot, t], 2)?.to_dtype(packed.dtype())?], 0)?;
+            target_rgb = Tensor::cat(&[target_rgb, tg.rgb.clone()], 0)?;
+            intrinsics.extend_from_slice(tg.intrinsics);
+            target_scale = Some(s);
+        }
         let renderer = SplatRenderer { width: w, height: h, ..self.renderer.clone() };
-        let rendered = renderer.render(&packed, &w2c.to_dtype(packed.dtype())?, &intrinsics)?.narrow(3, 0, 3)?;
+        let rendered = renderer.render(&packed, &w2c, &intrinsics)?.narrow(3, 0, 3)?;
         timings.push(("render", t.elapsed()));
 
         let t = Instant::now();
         let wts = &self.weights;
-        let l_mse = mse(&rendered, clip.target_rgb)?;
+        let l_mse = mse(&rendered, &target_rgb)?;
         let mut total = (&l_mse * wts.mse)?;
         let l_lpips = match (&self.lpips, wts.lpips > 0.0) {
             (Some(lp), true) => {
                 let nchw = |t: &Tensor| t.permute((0, 3, 1, 2));
-                let d = lp.forward(&nchw(&rendered)?, &nchw(clip.target_rgb)?)?.mean_all()?;
+                let d = lp.forward(&nchw(&rendered)?, &nchw(&target_rgb)?)?.mean_all()?;
                 total = (total + (&d * wts.lpips)?)?;
                 Some(d)
             }
@@ -113,11 +150,20 @@ impl Objective {
             _ => None,
         };
         timings.push(("losses", t.elapsed()));
-        Ok(LossTerms { total, mse: l_mse, lpips: l_lpips, cam: l_cam, ray: l_ray, intrinsics, timings })
+        let context_views = clip.images.dim(0)?;
+        Ok(LossTerms { total, mse: l_mse, lpips: l_lpips, cam: l_cam, ray: l_ray, intrinsics, rendered: rendered.detach(), context_views, target_scale, timings })
     }
 }
 
 /// Pixel intrinsics [V, 3, 3] as the numbers the rasterizer takes.
 pub fn intrinsics_of(k: &Tensor) -> Result<Vec<Intrinsics>> {
     Ok(k.to_dtype(DType::F64)?.to_vec3::<f64>()?.iter().map(|m| Intrinsics { fx: m[0][0], fy: m[1][1], cx: m[0][2], cy: m[1][2] }).collect())
+}
+
+/// Largest distance of a camera centre from the first one's, for w2c [V, 3, 4] (a number, no gradient).
+fn spread(w2c: &Tensor) -> Result<f64> {
+    let m = w2c.to_dtype(DType::F64)?.to_vec3::<f64>()?;
+    let centre = |e: &Vec<Vec<f64>>| -> [f64; 3] { std::array::from_fn(|c| -(0..3).map(|r| e[r][c] * e[r][3]).sum::<f64>()) };
+    let c0 = centre(&m[0]);
+    Ok(m.iter().map(|e| { let c = centre(e); (0..3).map(|i| (c[i] - c0[i]).powi(2)).sum::<f64>().sqrt() }).fold(0.0, f64::max))
 }

@@ -1,0 +1,177 @@
+//! Scenes with exact ground truth: a room of Gaussians whose walls and floor carry a real photo's colours, rendered
+//! with splat-wgpu along a smooth camera path and written as `cameras.json` + PNG frames (a scene folder the
+//! dataset reader takes). Deterministic from the seed.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{ensure, Context, Result};
+use nalgebra::{Matrix3, Matrix4, Vector3};
+use rand::{rngs::StdRng, Rng, SeedableRng};
+use splat_wgpu::{Camera, Gaussians, RenderOptions};
+
+use crate::export::cameras::{CameraFile, CameraRecord};
+use crate::export::write_atomically;
+
+/// The camera path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CameraPath {
+    /// walking into the room with a gentle sway
+    Forward,
+    /// circling the room's centre, facing it
+    Orbit,
+    /// a random smooth wander (sum of low-frequency sines)
+    Drift,
+}
+
+impl std::str::FromStr for CameraPath {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Ok(match s {
+            "forward" => Self::Forward,
+            "orbit" => Self::Orbit,
+            "drift" => Self::Drift,
+            _ => anyhow::bail!("unknown camera path `{s}` (forward | orbit | drift)"),
+        })
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct SyntheticSpec {
+    pub frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub path: CameraPath,
+    /// horizontal field of view in degrees
+    pub fov_deg: f64,
+    /// the photo whose colours texture the room
+    pub texture: PathBuf,
+    /// Gaussians along the room's width (the density of the walls)
+    pub resolution: usize,
+    pub seed: u64,
+}
+
+const SH_C0: f32 = 0.282_094_8;
+
+/// The room: back wall (z = 4), floor (y = 1), side walls (x = ±2) and ceiling (y = −1.5), each a grid of opaque
+/// isotropic Gaussians coloured by the photo (mirrored per surface so the walls differ).
+pub fn room(texture: &image::RgbImage, resolution: usize) -> Gaussians {
+    let mut g = Gaussians { means: vec![], quats_wxyz: vec![], scales: vec![], opacities: vec![], sh: vec![], sh_degree: 0 };
+    let spacing = 4.0 / resolution as f32;
+    let (tw, th) = (texture.width() as f32, texture.height() as f32);
+    let mut surface = |origin: [f32; 3], u: [f32; 3], v: [f32; 3], nu: usize, nv: usize, flip: bool| {
+        for i in 0..nu {
+            for j in 0..nv {
+                let (a, b) = ((i as f32 + 0.5) / nu as f32, (j as f32 + 0.5) / nv as f32);
+                let p: [f32; 3] = std::array::from_fn(|k| origin[k] + a * u[k] + b * v[k]);
+                let tx = if flip { 1.0 - a } else { a };
+                let px = texture.get_pixel(((tx * tw) as u32).min(texture.width() - 1), ((b * th) as u32).min(texture.height() - 1));
+                g.means.push(p);
+                g.quats_wxyz.push([1.0, 0.0, 0.0, 0.0]);
+                g.scales.push([spacing * 0.7; 3]);
+                g.opacities.push(0.99);
+                g.sh.push(std::array::from_fn(|c| (px[c] as f32 / 255.0 - 0.5) / SH_C0));
+            }
+        }
+    };
+    let n = resolution;
+    surface([-2.0, -1.5, 4.0], [4.0, 0.0, 0.0], [0.0, 2.5, 0.0], n, n * 5 / 8, false); // back wall
+    surface([-2.0, 1.0, -2.0], [4.0, 0.0, 0.0], [0.0, 0.0, 6.0], n, n * 3 / 2, true); // floor
+    surface([-2.0, -1.5, -2.0], [0.0, 0.0, 6.0], [0.0, 2.5, 0.0], n * 3 / 2, n * 5 / 8, true); // left wall
+    surface([2.0, -1.5, 4.0], [0.0, 0.0, -6.0], [0.0, 2.5, 0.0], n * 3 / 2, n * 5 / 8, false); // right wall
+    surface([-2.0, -1.5, -2.0], [4.0, 0.0, 0.0], [0.0, 0.0, 6.0], n, n * 3 / 2, false); // ceiling
+    g
+}
+
+/// World-to-camera of a camera at `eye` looking at `target` (OpenCV axes, world y down).
+pub fn look_at(eye: Vector3<f64>, target: Vector3<f64>) -> Matrix4<f64> {
+    let fwd = (target - eye).normalize();
+    let right = Vector3::new(0.0, 1.0, 0.0).cross(&fwd).normalize();
+    let right = if right.x.is_finite() { right } else { Vector3::x() };
+    let down = fwd.cross(&right);
+    let r = Matrix3::from_rows(&[right.transpose(), down.transpose(), fwd.transpose()]);
+    let mut m = Matrix4::identity();
+    m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    m.fixed_view_mut::<3, 1>(0, 3).copy_from(&(-r * eye));
+    m
+}
+
+/// The w2c of frame `i` of `n` on `path`.
+pub fn path_pose(path: CameraPath, i: usize, n: usize, rng_phases: &[f64; 6]) -> Matrix4<f64> {
+    let t = if n > 1 { i as f64 / (n - 1) as f64 } else { 0.0 };
+    match path {
+        CameraPath::Forward => {
+            let eye = Vector3::new(0.3 * (t * 6.0).sin(), 0.1 * (t * 4.0).sin(), -1.5 + 3.0 * t);
+            look_at(eye, eye + Vector3::new(0.25 * (t * 3.0).sin(), 0.05, 2.0))
+        }
+        CameraPath::Orbit => {
+            let a = std::f64::consts::PI * (0.6 * t - 0.3);
+            let centre = Vector3::new(0.0, 0.0, 2.0);
+            look_at(centre + Vector3::new(1.4 * a.sin(), -0.1, -3.0 * a.cos()), centre)
+        }
+        CameraPath::Drift => {
+            let p = rng_phases;
+            let eye = Vector3::new(0.8 * (2.0 * t + p[0]).sin(), 0.3 * (3.0 * t + p[1]).sin(), -0.5 + 1.0 * (1.5 * t + p[2]).sin());
+            let look = Vector3::new(0.8 * (2.5 * t + p[3]).sin(), 0.2 * (2.0 * t + p[4]).sin(), 3.0 + 0.5 * (t + p[5]).sin());
+            look_at(eye, look)
+        }
+    }
+}
+
+/// Renders the scene into `out` (`frame_NNNNN.png` + `cameras.json`) and returns the cameras.
+pub fn generate(spec: &SyntheticSpec, out: &Path) -> Result<CameraFile> {
+    ensure!(spec.frames >= 1 && spec.width > 0 && spec.height > 0, "a synthetic scene needs frames and a size");
+    ensure!(spec.fov_deg > 0.0 && spec.fov_deg < 170.0, "field of view {} is not in (0, 170) degrees", spec.fov_deg);
+    let texture = image::open(&spec.texture).with_context(|| format!("cannot read the texture {}", spec.texture.display()))?.to_rgb8();
+    let scene = room(&texture, spec.resolution);
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut rng = StdRng::seed_from_u64(spec.seed);
+    let phases: [f64; 6] = std::array::from_fn(|_| rng.random_range(0.0..std::f64::consts::TAU));
+    let fx = spec.width as f64 / 2.0 / (spec.fov_deg.to_radians() / 2.0).tan();
+    let options = RenderOptions::default();
+    let mut cameras = Vec::with_capacity(spec.frames);
+    for i in 0..spec.frames {
+        let w2c = path_pose(spec.path, i, spec.frames, &phases);
+        let rec = CameraRecord {
+            name: format!("frame_{i:05}"),
+            width: spec.width as usize,
+            height: spec.height as usize,
+            fx,
+            fy: fx,
+            cx: spec.width as f64 / 2.0,
+            cy: spec.height as f64 / 2.0,
+            w2c: std::array::from_fn(|r| std::array::from_fn(|c| w2c[(r, c)])),
+        };
+        let cam = Camera {
+            w2c: rec.w2c.map(|r| r.map(|v| v as f32)),
+            fx: fx as f32,
+            fy: fx as f32,
+            cx: rec.cx as f32,
+            cy: rec.cy as f32,
+            width: spec.width,
+            height: spec.height,
+        };
+        let img = crate::render::to_image(&splat_wgpu::cpu::render(&scene, &cam, &options)?);
+        let dest = out.join(format!("{}.png", rec.name));
+        write_atomically(&dest, |tmp| Ok(img.save_with_format(tmp, image::ImageFormat::Png)?))?;
+        cameras.push(rec);
+    }
+    let file = CameraFile { cameras };
+    write_atomically(&out.join("cameras.json"), |tmp| Ok(std::fs::write(tmp, serde_json::to_string_pretty(&file)?)?))?;
+    Ok(file)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cameras_look_where_they_should() {
+        let m = look_at(Vector3::new(0.0, 0.0, 0.0), Vector3::new(0.0, 0.0, 1.0));
+        assert!((m - Matrix4::identity()).norm() < 1e-12, "looking down +z from the origin is the identity");
+        let m = look_at(Vector3::new(1.0, 0.0, 0.0), Vector3::new(1.0, 0.0, 5.0));
+        let p = m * nalgebra::Vector4::new(1.0, 0.0, 5.0, 1.0);
+        assert!(p.x.abs() < 1e-12 && p.y.abs() < 1e-12 && (p.z - 5.0).abs() < 1e-12);
+        let r = m.fixed_view::<3, 3>(0, 0);
+        assert!((r.determinant() - 1.0).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,494 @@
+//! `nodrift3r finetune`: the paper's training recipe (§3.2-3.3) as one resumable loop.
+//!
+//! Per step: draw a scene, a view count and an interval (Dual-Frequency Viewpoint Scheduling), load the clip,
+//! evaluate the objective (context views rendered from the predicted cameras, targets from their true ones), back-
+//! propagate through the checkpointed network and the rasterizer, and take an AdamW step (backbone and heads in two
+//! groups, warm-up + cosine, global-norm clipping, accumulation). Every `save_every` steps a checkpoint; at the end
+//! `OUT/model/` (config.json + model.safetensors), a normal RGC model folder.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use rand::Rng;
+use serde_json::json;
+
+use super::lpips::{Lpips, Net};
+use super::objective::{Clip, Objective, RenderIntrinsics, Targets};
+use super::optimizer::{accumulate, named_gradients, AdamW, Gradients, Group, LrSchedule};
+use super::render_op::{RasterBackend, SplatRenderer};
+use super::report::{plot_curves, register_fonts, save_validation, StepLog, StepRecord};
+use super::state::{self, step_rng, CheckpointState};
+use super::viewpoints::{IntervalSource, ViewpointSchedule};
+use crate::config::ModelConfig;
+use crate::data::clip::{load_clip, sample_clip, ClipFrames, ClipTensors};
+use crate::data::Scene;
+use crate::export::write_atomically;
+use crate::model::checkpoint::backward;
+use crate::model::net::Da3Model;
+use crate::model::rgc_init::init_checkpoint;
+use crate::preprocess::ResizeMethod;
+use crate::train::losses::LossWeights;
+use crate::weights::{resolve_model, StrictLoader, TrainableVars};
+
+/// Which parameters train.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Freeze {
+    None,
+    Backbone,
+    Heads,
+}
+
+impl std::str::FromStr for Freeze {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Ok(match s {
+            "none" => Self::None,
+            "backbone" => Self::Backbone,
+            "heads" => Self::Heads,
+            _ => bail!("unknown --freeze `{s}` (backbone | heads | none)"),
+        })
+    }
+}
+
+/// Number of context views: fixed or drawn uniformly per step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ViewCount {
+    pub min: usize,
+    pub max: usize,
+}
+
+impl std::str::FromStr for ViewCount {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let parse = |t: &str| t.trim().parse::<usize>().with_context(|| format!("--views `{s}`: expected N or MIN-MAX"));
+        let (min, max) = match s.split_once('-') {
+            Some((a, b)) => (parse(a)?, parse(b)?),
+            None => (parse(s)?, parse(s)?),
+        };
+        ensure!(min >= 2 && min <= max, "--views `{s}`: needs 2 <= MIN <= MAX (one view has no relative pose)");
+        Ok(Self { min, max })
+    }
+}
+
+/// How the rasterizer runs inside the training step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RendererChoice {
+    Auto,
+    Gpu,
+    Cpu,
+}
+
+impl std::str::FromStr for RendererChoice {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Ok(match s {
+            "auto" => Self::Auto,
+            "gpu" => Self::Gpu,
+            "cpu" => Self::Cpu,
+            _ => bail!("unknown --renderer `{s}` (auto | gpu | cpu)"),
+        })
+    }
+}
+
+/// Everything a run is configured by.
+#[derive(Clone, Debug)]
+pub struct FinetuneConfig {
+    pub model: String,
+    pub data: Vec<PathBuf>,
+    pub out: PathBuf,
+    pub steps: usize,
+    pub views: ViewCount,
+    /// held-out views per clip (between the context views)
+    pub targets: usize,
+    pub res: usize,
+    pub resize: ResizeMethod,
+    /// heads' learning rate; the backbone's is `lr * backbone_lr_scale`
+    pub lr: f64,
+    pub backbone_lr_scale: f64,
+    pub weight_decay: f64,
+    pub warmup: usize,
+    pub final_lr_factor: f64,
+    pub clip_grad: Option<f64>,
+    pub accumulate: usize,
+    pub freeze: Freeze,
+    pub weights: LossWeights,
+    pub lpips_net: Net,
+    pub schedule: ViewpointSchedule,
+    /// DINOv2 checkpoint for the overlap scores (folder or repo id); `None`: the default
+    pub overlap_model: Option<String>,
+    pub save_every: usize,
+    pub keep_checkpoints: usize,
+    pub val_every: usize,
+    pub renderer: RendererChoice,
+    pub sh_degree: usize,
+    pub seed: u64,
+    pub resume: bool,
+    pub device: Device,
+}
+
+/// The settings a resumed run must share with the one it continues (the rest, e.g. `--steps`, may change).
+fn run_fingerprint(c: &FinetuneConfig) -> serde_json::Value {
+    json!({
+        "model": c.model, "data": c.data, "views": [c.views.min, c.views.max], "targets": c.targets, "res": c.res,
+        "resize": c.resize.name(), "lr": c.lr, "backbone_lr_scale": c.backbone_lr_scale, "weight_decay": c.weight_decay,
+        "warmup": c.warmup, "accumulate": c.accumulate, "freeze": format!("{:?}", c.freeze),
+        "weights": [c.weights.mse, c.weights.lpips, c.weights.cam, c.weights.ray], "seed": c.seed,
+        "curriculum": c.schedule.curriculum, "replay": c.schedule.replay, "g_max": c.schedule.g_max,
+    })
+}
+
+/// What a finished run reports.
+#[derive(Clone, Debug)]
+pub struct FinetuneSummary {
+    pub steps_run: usize,
+    pub resumed_from: Option<usize>,
+    pub model_dir: PathBuf,
+    pub last: Option<StepRecord>,
+}
+
+/// Per-scene `g_curr(τ)`: the largest interval whose overlap exceeds τ (see `train::overlap`).
+pub trait IntervalOracle {
+    fn g_curr(&self, scene: usize, threshold: f64) -> usize;
+}
+
+/// The model being trained with its parameters in optimizer groups.
+struct Trainee {
+    model: Da3Model,
+    vars: TrainableVars,
+    config_json: String,
+}
+
+fn is_backbone(name: &str) -> bool {
+    name.starts_with("model.backbone.")
+}
+
+/// Loads (or first creates, from a plain DA3 model, under `OUT/init/`) the RGC model with trainable weights.
+fn load_trainee(cfg: &FinetuneConfig) -> Result<Trainee> {
+    let files = resolve_model(&cfg.model)?;
+    let is_rgc = matches!(files.model_config()?, ModelConfig::Single(ref n) if n.rgc.is_some());
+    let files = if is_rgc {
+        files
+    } else {
+        let init = cfg.out.join("init");
+        if !init.join("model.safetensors").is_file() || !init.join("config.json").is_file() {
+            let r = init_checkpoint(&cfg.model, &init, cfg.sh_degree, cfg.seed)
+                .with_context(|| format!("making an RGC model of {} in {}", cfg.model, init.display()))?;
+            eprintln!(
+                "{} is a DA3 model: its RGC version is {} ({} Gaussian-head tensors from the depth head, {} new)",
+                cfg.model,
+                init.display(),
+                r.copied.len(),
+                r.initialised.len()
+            );
+        }
+        resolve_model(init.to_str().context("output path is not UTF-8")?)?
+    };
+    let mcfg = files.model_config()?;
+    let (loader, vars) = StrictLoader::trainable(&files.weights, DType::F32, &cfg.device)?;
+    let model = Da3Model::new(loader.vb.clone(), &mcfg)
+        .with_context(|| format!("{} does not match the architecture in {}", files.weights.display(), files.config.display()))?;
+    loader.finish()?;
+    let config_json = std::fs::read_to_string(&files.config).with_context(|| format!("cannot read {}", files.config.display()))?;
+    Ok(Trainee { model, vars, config_json })
+}
+
+fn make_renderer(choice: RendererChoice) -> Result<RasterBackend> {
+    Ok(match choice {
+        RendererChoice::Cpu => RasterBackend::CpuF32,
+        RendererChoice::Gpu => RasterBackend::Gpu(Arc::new(splat_wgpu::Renderer::new()?)),
+        RendererChoice::Auto => match splat_wgpu::Renderer::new() {
+            Ok(r) => RasterBackend::Gpu(Arc::new(r)),
+            Err(e) => {
+                eprintln!("warning: no GPU adapter ({e:#}); rendering on the CPU");
+                RasterBackend::CpuF32
+            }
+        },
+    })
+}
+
+/// One drawn clip: which scene and frames, and why this interval.
+struct Draw {
+    scene: usize,
+    frames: ClipFrames,
+    source: IntervalSource,
+    threshold: f64,
+}
+
+fn draw_clip(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle, step: usize, sub: u64) -> Result<Draw> {
+    let mut rng = step_rng(cfg.seed, step, sub);
+    let scene = rng.random_range(0..scenes.len());
+    let views = rng.random_range(cfg.views.min..=cfg.views.max);
+    let choice = cfg.schedule.choose(step, cfg.steps, |tau| oracle.g_curr(scene, tau), &mut rng);
+    let frames = sample_clip(scenes[scene].frames.len(), views, choice.interval, cfg.targets, &mut rng)
+        .with_context(|| format!("scene `{}`", scenes[scene].name))?;
+    Ok(Draw { scene, frames, source: choice.source, threshold: choice.threshold })
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+}
+
+fn psnr_of(rendered: &Tensor, target: &Tensor) -> Result<f64> {
+    let m = scalar(&(rendered.to_dtype(DType::F64)? - target.to_dtype(DType::F64)?)?.sqr()?.mean_all()?)?;
+    Ok(-10.0 * m.max(1e-12).log10())
+}
+
+/// Runs (or continues, with `resume`) a fine-tuning run on already loaded and validated scenes.
+pub fn run(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle) -> Result<FinetuneSummary> {
+    ensure!(!scenes.is_empty(), "the dataset has no scenes");
+    ensure!(cfg.steps > 0, "--steps must be positive");
+    ensure!(cfg.accumulate >= 1, "--accumulate must be at least 1");
+    ensure!(cfg.save_every >= 1, "--save-every must be at least 1");
+    std::fs::create_dir_all(&cfg.out).with_context(|| format!("cannot create {}", cfg.out.display()))?;
+    register_fonts();
+    let ckpt_root = cfg.out.join("checkpoints");
+    if !cfg.resume && !state::list(&ckpt_root)?.is_empty() {
+        bail!("{} already holds checkpoints: pass --resume to continue that run, or choose another -o", ckpt_root.display());
+    }
+
+    let trainee = load_trainee(cfg)?;
+    let groups = vec![
+        Group { name: "backbone".into(), lr: cfg.lr * cfg.backbone_lr_scale, weight_decay: cfg.weight_decay },
+        Group { name: "heads".into(), lr: cfg.lr, weight_decay: cfg.weight_decay },
+    ];
+    let params: Vec<(String, candle_core::Var, usize)> = trainee
+        .vars
+        .named()
+        .into_iter()
+        .filter(|(n, _)| match cfg.freeze {
+            Freeze::None => true,
+            Freeze::Backbone => !is_backbone(n),
+            Freeze::Heads => is_backbone(n),
+        })
+        .map(|(n, v)| {
+            let g = if is_backbone(&n) { 0 } else { 1 };
+            (n, v, g)
+        })
+        .collect();
+    ensure!(!params.is_empty(), "--freeze {:?} leaves nothing to train", cfg.freeze);
+    let mut opt = AdamW::new(params, groups)?;
+    let trained = opt.params();
+    let trained_vars: Vec<candle_core::Var> = trained.iter().map(|(_, v)| v.clone()).collect();
+
+    let fingerprint = run_fingerprint(cfg);
+    let resumed = if cfg.resume { state::restore_latest(&ckpt_root, &trainee.vars, &mut opt)? } else { None };
+    if let Some(s) = &resumed {
+        if s.run != fingerprint {
+            bail!(
+                "{}: the checkpoint was written by a run with other settings ({}); resume with the same options",
+                ckpt_root.display(),
+                s.run
+            );
+        }
+        eprintln!("resuming after step {} from {}", s.step, ckpt_root.display());
+    } else if cfg.resume {
+        eprintln!("--resume: no checkpoint in {}, starting from step 0", ckpt_root.display());
+    }
+    let start = resumed.as_ref().map(|s| s.step).unwrap_or(0);
+    let (mut log, mut records) = StepLog::open(&cfg.out.join("log.jsonl"), Some(start.saturating_sub(1)).filter(|_| start > 0))?;
+
+    let lpips = if cfg.weights.lpips > 0.0 {
+        Some(Lpips::load_default(cfg.lpips_net, &cfg.device).context("the LPIPS term needs its weights (or pass --lpips-weight 0)")?)
+    } else {
+        None
+    };
+    let objective = Objective {
+        weights: cfg.weights,
+        renderer: SplatRenderer { backend: make_renderer(cfg.renderer)?, options: Default::default(), width: 0, height: 0 },
+        lpips,
+    };
+    let schedule = LrSchedule { warmup: cfg.warmup, total: cfg.steps, final_factor: cfg.final_lr_factor };
+    let bar = progress_bar(cfg.steps, start);
+    let mut last_good = state::list(&ckpt_root)?.pop().map(|(_, p)| p);
+    let mut warned_missing = false;
+
+    for step in start..cfg.steps {
+        let t0 = Instant::now();
+        let mut grads = Gradients::new();
+        let mut sums = [0f64; 6]; // loss, rgb, mse, lpips, cam, ray
+        let mut has = [false; 3]; // lpips, cam, ray
+        let mut psnr = 0.0;
+        let mut first: Option<(Draw, ClipTensors, Tensor)> = None;
+        for micro in 0..cfg.accumulate {
+            let draw = draw_clip(cfg, scenes, oracle, step, micro as u64)?;
+            let scene = &scenes[draw.scene];
+            let clip = load_clip(scene, &draw.frames, cfg.res, cfg.resize, DType::F32, &cfg.device)?;
+            let terms = objective.evaluate(&trainee.model, &as_objective_clip(&clip), &RenderIntrinsics::Predicted)?;
+            let total = scalar(&terms.total)?;
+            if !total.is_finite() {
+                let kept = last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into());
+                bail!(
+                    "step {step}: the loss is {total} on scene `{}` (frames {:?}); stopped. Last good checkpoint: {kept}",
+                    scene.name,
+                    draw.frames.context
+                );
+            }
+            let store = backward(&terms.total, &trained_vars)?;
+            accumulate(&mut grads, named_gradients(&store, &trained))?;
+            let opt_val = |t: &Option<Tensor>| -> Result<Option<f64>> { t.as_ref().map(scalar).transpose() };
+            let (lp, cam, ray) = (opt_val(&terms.lpips)?, opt_val(&terms.cam)?, opt_val(&terms.ray)?);
+            let mse = scalar(&terms.mse)?;
+            sums[0] += total;
+            sums[1] += cfg.weights.mse * mse + cfg.weights.lpips * lp.unwrap_or(0.0);
+            sums[2] += mse;
+            for (i, v) in [lp, cam, ray].into_iter().enumerate() {
+                if let Some(v) = v {
+                    sums[3 + i] += v;
+                    has[i] = true;
+                }
+            }
+            psnr += psnr_of(&terms.rendered.narrow(0, 0, terms.context_views)?, &clip.rgb)?;
+            if micro == 0 {
+                first = Some((draw, clip, terms.rendered));
+            }
+        }
+        if !warned_missing {
+            let missing = opt.missing_gradients(&grads);
+            if !missing.is_empty() {
+                eprintln!("note: {} trained tensors get no gradient from this objective (e.g. `{}`)", missing.len(), missing[0]);
+            }
+            warned_missing = true;
+        }
+        let factor = schedule.factor(step);
+        let stats = opt.step(&grads, factor, 1.0 / cfg.accumulate as f64, cfg.clip_grad)
+            .with_context(|| format!("step {step}: the optimizer step failed"))?;
+        let n = cfg.accumulate as f64;
+        let (draw, clip, rendered) = first.expect("at least one micro-step");
+        let record = StepRecord {
+            step,
+            loss: sums[0] / n,
+            rgb: sums[1] / n,
+            mse: sums[2] / n,
+            lpips: has[0].then(|| sums[3] / n),
+            cam: has[1].then(|| sums[4] / n),
+            ray: has[2].then(|| sums[5] / n),
+            psnr: psnr / n,
+            lr: cfg.lr * factor,
+            interval: draw.frames.interval,
+            interval_source: serde_json::to_value(draw.source)?.as_str().unwrap_or("").to_string(),
+            threshold: draw.threshold,
+            views: draw.frames.context.len(),
+            targets: draw.frames.targets.len(),
+            scene: scenes[draw.scene].name.clone(),
+            grad_norm: stats.grad_norm,
+            seconds: t0.elapsed().as_secs_f64(),
+        };
+        log.append(&record)?;
+        report_progress(&bar, &record, cfg.steps);
+        records.push(record);
+        let done = step + 1;
+        if cfg.val_every > 0 && (done % cfg.val_every == 0 || done == cfg.steps) {
+            let mut all = clip.rgb.clone();
+            if let Some(t) = &clip.targets {
+                all = Tensor::cat(&[all, t.rgb.clone()], 0)?;
+            }
+            save_validation(&clip.rgb, &rendered, &all, &cfg.out.join("val").join(format!("step-{done}.png")))?;
+        }
+        if done % cfg.save_every == 0 || done == cfg.steps {
+            let st = CheckpointState { step: done, seed: cfg.seed, run: fingerprint.clone() };
+            last_good = Some(state::save(&ckpt_root, &trainee.vars, &opt, &st, cfg.keep_checkpoints)?);
+            plot_curves(&records, &cfg.out.join("curves.png"))?;
+        }
+    }
+    if let Some(b) = &bar {
+        b.finish();
+    }
+    let model_dir = cfg.out.join("model");
+    write_model(&model_dir, &trainee.vars, &trainee.config_json)?;
+    plot_curves(&records, &cfg.out.join("curves.png"))?;
+    Ok(FinetuneSummary { steps_run: cfg.steps.saturating_sub(start), resumed_from: resumed.map(|s| s.step), model_dir, last: records.last().cloned() })
+}
+
+fn as_objective_clip(c: &ClipTensors) -> Clip<'_> {
+    Clip {
+        images: &c.images,
+        target_rgb: &c.rgb,
+        gt_pose: Some(&c.gt_pose),
+        gt_rays: Some(&c.gt_rays),
+        targets: c.targets.as_ref().map(|t| Targets { rgb: &t.rgb, w2c: &t.w2c, intrinsics: &t.intrinsics, context_w2c: &c.gt_w2c }),
+    }
+}
+
+/// `OUT/model/`: the trained weights under their stored names and the RGC config (written last: a folder with a
+/// config.json is complete).
+pub fn write_model(dir: &Path, vars: &TrainableVars, config_json: &str) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let tensors: std::collections::HashMap<String, Tensor> = vars.named().into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+    write_atomically(&dir.join("model.safetensors"), |tmp| Ok(candle_core::safetensors::save(&tensors, tmp)?))?;
+    write_atomically(&dir.join("config.json"), |tmp| Ok(std::fs::write(tmp, config_json)?))
+}
+
+fn progress_bar(total: usize, start: usize) -> Option<indicatif::ProgressBar> {
+    if !std::io::stderr().is_terminal() {
+        return None;
+    }
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{per_sec}, ETA {eta}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(start as u64);
+    Some(bar)
+}
+
+fn report_progress(bar: &Option<indicatif::ProgressBar>, r: &StepRecord, total: usize) {
+    let opt = |v: Option<f64>| v.map(|v| format!("{v:.4}")).unwrap_or_else(|| "-".into());
+    let msg = format!(
+        "loss {:.4} mse {:.4} lpips {} cam {} ray {} psnr {:.2} g {}",
+        r.loss,
+        r.mse,
+        opt(r.lpips),
+        opt(r.cam),
+        opt(r.ray),
+        r.psnr,
+        r.interval
+    );
+    match bar {
+        Some(b) => {
+            b.set_message(msg);
+            b.inc(1);
+        }
+        None => eprintln!("step {}/{total} {msg} ({:.2} s)", r.step + 1, r.seconds),
+    }
+}
+
+/// `g_curr` from each scene's overlap matrix.
+pub struct OverlapOracle(pub Vec<super::overlap::OverlapMatrix>);
+
+impl IntervalOracle for OverlapOracle {
+    fn g_curr(&self, scene: usize, threshold: f64) -> usize {
+        self.0[scene].g_curr(threshold)
+    }
+}
+
+/// The oracle of a run without the overlap curriculum (it is never asked).
+pub struct NoCurriculum;
+
+impl IntervalOracle for NoCurriculum {
+    fn g_curr(&self, _: usize, _: f64) -> usize {
+        1
+    }
+}
+
+/// Loads and checks the dataset (every problem reported before any training) and, when the curriculum is on, the
+/// overlap scores of every scene (cached under `OUT/overlap/`).
+pub fn prepare(cfg: &FinetuneConfig) -> Result<(Vec<Scene>, Box<dyn IntervalOracle>)> {
+    let scenes = crate::data::dataset::load_dataset(&cfg.data)?;
+    crate::data::dataset::validate(&scenes, cfg.views.max)?;
+    if !cfg.schedule.curriculum {
+        return Ok((scenes, Box::new(NoCurriculum)));
+    }
+    let features = super::overlap::load_overlap_model(cfg.overlap_model.as_deref(), Some(&cfg.model), &cfg.device)?;
+    let cache = cfg.out.join("overlap");
+    let t = Instant::now();
+    let matrices = scenes
+        .iter()
+        .map(|s| super::overlap::overlap_scores(s, &features, &cache))
+        .collect::<Result<Vec<_>>>()?;
+    eprintln!("overlap scores of {} scene(s) ready in {:.1}s ({})", scenes.len(), t.elapsed().as_secs_f64(), cache.display());
+    Ok((scenes, Box::new(OverlapOracle(matrices))))
+}

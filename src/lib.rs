@@ -20,3 +20,4 @@ pub mod bench;
 pub mod pipeline;
 pub mod render;
 pub mod train;
+pub mod data;

@@ -183,6 +183,21 @@ impl StrictLoader {
         Ok(Self { vb, file: file.to_path_buf(), inventory, used })
     }
 
+    /// A strict loader that reads the file through `wrap` (a backend that renames or assembles keys, e.g. HF
+    /// Dinov2's layout seen as the backbone's): `finish` still checks that every stored tensor was consumed.
+    pub(crate) fn wrapped<B: SimpleBackend + 'static>(
+        file: &Path,
+        dtype: DType,
+        device: &Device,
+        wrap: impl FnOnce(StrictSafetensors) -> B,
+    ) -> Result<Self> {
+        let backend = StrictSafetensors::open(file)?;
+        let inventory = backend.inventory();
+        let used = backend.used_handle();
+        let vb = VarBuilder::from_backend(Box::new(wrap(backend)), dtype, device.clone());
+        Ok(Self { vb, file: file.to_path_buf(), inventory, used })
+    }
+
     /// Errors when the file holds tensors the network never asked for.
     pub fn finish(self) -> Result<()> {
         let used = self.used.lock().unwrap();

@@ -15,7 +15,7 @@ use super::{Recorder, Trace};
 use crate::config::BackboneConfig;
 
 /// DINOv2's historical +0.1 in the position-embedding scale factor.
-const POS_EMBED_OFFSET: f64 = 0.1;
+pub const POS_EMBED_OFFSET: f64 = 0.1;
 
 /// Features handed to the heads for one output layer (original view order).
 #[derive(Debug, Clone)]
@@ -88,30 +88,9 @@ impl Backbone {
         &self.cfg
     }
 
-    /// Learned position embedding resized to a ph x pw grid: [1, 1+Np, D]. The bicubic resize is two products
-    /// with fixed tap matrices (`Wy · grid · Wxᵀ`), so the table keeps its gradient at any input size.
+    /// Learned position embedding resized to a ph x pw grid: [1, 1+Np, D] (see [`resize_pos_embed`]).
     pub fn interpolated_pos_embed(&self, ph: usize, pw: usize) -> Result<Tensor> {
-        let d = self.cfg.embed_dim;
-        let m = self.cfg.img_size / self.cfg.patch_size;
-        if ph == m && pw == m {
-            return Ok(self.pos_embed.clone());
-        }
-        let dev = self.pos_embed.device();
-        let dt = self.pos_embed.dtype();
-        let taps = |out: usize| -> Result<Tensor> {
-            let mut w = vec![0f32; out * m];
-            for (o, t) in bicubic_weights(m, out, POS_EMBED_OFFSET).iter().enumerate() {
-                for &(i, wt) in t {
-                    w[o * m + i] += wt;
-                }
-            }
-            Tensor::from_vec(w, (out, m), dev)?.to_dtype(dt)
-        };
-        let cls = self.pos_embed.narrow(1, 0, 1)?;
-        let grid = self.pos_embed.narrow(1, 1, m * m)?.reshape((m, m * d))?;
-        let rows = taps(ph)?.matmul(&grid)?.reshape((ph, m, d))?; // [ph, m, d]
-        let cells = taps(pw)?.unsqueeze(0)?.broadcast_as((ph, pw, m))?.contiguous()?.matmul(&rows)?; // [ph, pw, d]
-        Tensor::cat(&[cls, cells.reshape((1, ph * pw, d))?], 1)
+        resize_pos_embed(&self.pos_embed, self.cfg.img_size / self.cfg.patch_size, ph, pw, POS_EMBED_OFFSET)
     }
 
     /// Patch embedding + cls token + position embedding: [S, 1+Np, D] from images [S, 3, H, W].
@@ -257,6 +236,33 @@ fn inverse_permutation(perm: &[usize]) -> Vec<usize> {
 fn index_views(x: &Tensor, order: &[usize], dev: &Device) -> Result<Tensor> {
     let idx = Tensor::from_vec(order.iter().map(|&i| i as u32).collect::<Vec<_>>(), order.len(), dev)?;
     x.index_select(&idx, 0)
+}
+
+/// A learned position-embedding table [1, 1+m², D] (class row first, then an m x m grid) resized to a ph x pw grid
+/// with PyTorch's bicubic ([`bicubic_weights`] with `offset`: DINOv2's original +0.1, or 0 for a resize to an
+/// explicit size as HF's Dinov2 does): [1, 1+ph·pw, D]. The resize is two products with fixed tap matrices
+/// (`Wy · grid · Wxᵀ`), so the table keeps its gradient at any input size. The m x m grid itself is returned unchanged.
+pub fn resize_pos_embed(table: &Tensor, m: usize, ph: usize, pw: usize, offset: f64) -> Result<Tensor> {
+    if ph == m && pw == m {
+        return Ok(table.clone());
+    }
+    let d = table.dim(2)?;
+    let dev = table.device();
+    let dt = table.dtype();
+    let taps = |out: usize| -> Result<Tensor> {
+        let mut w = vec![0f32; out * m];
+        for (o, t) in bicubic_weights(m, out, offset).iter().enumerate() {
+            for &(i, wt) in t {
+                w[o * m + i] += wt;
+            }
+        }
+        Tensor::from_vec(w, (out, m), dev)?.to_dtype(dt)
+    };
+    let cls = table.narrow(1, 0, 1)?;
+    let grid = table.narrow(1, 1, m * m)?.reshape((m, m * d))?;
+    let rows = taps(ph)?.matmul(&grid)?.reshape((ph, m, d))?; // [ph, m, d]
+    let cells = taps(pw)?.unsqueeze(0)?.broadcast_as((ph, pw, m))?.contiguous()?.matmul(&rows)?; // [ph, pw, d]
+    Tensor::cat(&[cls, cells.reshape((1, ph * pw, d))?], 1)
 }
 
 /// PyTorch's bicubic (a = -0.75, align_corners=False, clamped borders) when a scale factor is given:

@@ -6,6 +6,7 @@ pub mod backbone;
 pub mod block;
 pub mod checkpoint;
 pub mod camera;
+pub mod dinov2;
 pub mod dpt;
 pub mod gs_adapter;
 pub mod lifting;

@@ -317,14 +317,23 @@ pub fn run(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle) 
             let draw = draw_clip(cfg, scenes, oracle, step, micro as u64)?;
             let scene = &scenes[draw.scene];
             let clip = load_clip(scene, &draw.frames, cfg.res, cfg.resize, DType::F32, &cfg.device)?;
-            let terms = objective.evaluate(&trainee.model, &as_objective_clip(&clip), &RenderIntrinsics::Predicted)?;
+            let kept = || last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into());
+            // a diverged model fails either here (e.g. non-finite cameras reach the rasterizer) or in the loss
+            let terms = objective.evaluate(&trainee.model, &as_objective_clip(&clip), &RenderIntrinsics::Predicted).map_err(|e| {
+                anyhow::anyhow!(
+                    "step {step} failed on scene `{}` (frames {:?}): {e:#}; stopped. Last good checkpoint: {}",
+                    scene.name,
+                    draw.frames.context,
+                    kept()
+                )
+            })?;
             let total = scalar(&terms.total)?;
             if !total.is_finite() {
-                let kept = last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into());
                 bail!(
-                    "step {step}: the loss is {total} on scene `{}` (frames {:?}); stopped. Last good checkpoint: {kept}",
+                    "step {step}: the loss is {total} on scene `{}` (frames {:?}); stopped. Last good checkpoint: {}",
                     scene.name,
-                    draw.frames.context
+                    draw.frames.context,
+                    kept()
                 );
             }
             let store = backward(&terms.total, &trained_vars)?;
@@ -381,7 +390,7 @@ pub fn run(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle) 
         report_progress(&bar, &record, cfg.steps);
         records.push(record);
         let done = step + 1;
-        if cfg.val_every > 0 && (done % cfg.val_every == 0 || done == cfg.steps) {
+        if (cfg.val_every > 0 && done % cfg.val_every == 0) || done == cfg.steps {
             let mut all = clip.rgb.clone();
             if let Some(t) = &clip.targets {
                 all = Tensor::cat(&[all, t.rgb.clone()], 0)?;

@@ -159,3 +159,29 @@ pub fn format_train_row(preset_name: &str, r: &TrainStepRow) -> String {
 fn gib(b: Option<u64>) -> String {
     b.map(|b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)).unwrap_or_else(|| "n/a".into())
 }
+
+/// Writes a model folder (config.json naming the preset + model.safetensors) of a preset with random weights
+/// (N(0, 0.02²), seeded): a real-sized checkpoint for timing `finetune` and `reconstruct` where no trained weights
+/// can be downloaded.
+pub fn write_random_model(preset_name: &str, dir: &std::path::Path, seed: u64) -> Result<usize> {
+    use rand::{rngs::StdRng, SeedableRng};
+    use rand_distr::Distribution;
+    let cfg = preset(preset_name)?;
+    let recorder = crate::weights::KeyRecorder::default();
+    Da3Model::new(recorder.var_builder(), &cfg).with_context(|| format!("building {preset_name}"))?;
+    let mut rng = StdRng::seed_from_u64(seed);
+    let normal = rand_distr::Normal::new(0f32, 0.02).expect("valid normal");
+    let mut tensors = std::collections::HashMap::new();
+    let mut count = 0;
+    for (name, shape) in recorder.recorded() {
+        let n: usize = shape.iter().product();
+        count += n;
+        let data: Vec<f32> = (0..n).map(|_| normal.sample(&mut rng)).collect();
+        tensors.insert(name, Tensor::from_vec(data, shape, &Device::Cpu)?);
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    crate::export::write_atomically(&dir.join("model.safetensors"), |tmp| Ok(candle_core::safetensors::save(&tensors, tmp)?))?;
+    let config = serde_json::json!({ "model_name": preset_name });
+    crate::export::write_atomically(&dir.join("config.json"), |tmp| Ok(std::fs::write(tmp, serde_json::to_string_pretty(&config)?)?))?;
+    Ok(count)
+}

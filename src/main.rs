@@ -29,6 +29,9 @@ enum Command {
     Synthesize(SynthesizeArgs),
     /// Fine-tune a DA3 or RGC model with the paper's objective and viewpoint schedule on posed scenes.
     Finetune(FinetuneArgs),
+    /// Image metrics (PSNR, SSIM, LPIPS) of predicted views against ground truth, and/or pose metrics (AUC, RRA/RTA,
+    /// ATE) of predicted cameras against true ones.
+    Metrics(MetricsArgs),
 }
 
 #[derive(Args)]
@@ -53,6 +56,10 @@ struct SynthesizeArgs {
     /// Gaussians across the room's width.
     #[arg(long, default_value_t = 160)]
     density: usize,
+    /// cameras (cameras.json) | transforms (nerfstudio transforms.json) | colmap (images/ + sparse/0 text);
+    /// cameras.json and depth.safetensors are always written.
+    #[arg(long, default_value = "cameras")]
+    layout: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -74,7 +81,7 @@ fn synthesize(a: SynthesizeArgs) -> Result<()> {
         resolution: a.density,
         seed: a.seed,
     };
-    let cams = nodrift3r::data::synthetic::generate(&spec, &a.output)?;
+    let cams = nodrift3r::data::synthetic::generate_as(&spec, &a.output, a.layout.parse()?)?;
     eprintln!("wrote {} frames of {w}x{h} and cameras.json", cams.cameras.len());
     println!("{}", a.output.display());
     Ok(())
@@ -171,17 +178,72 @@ struct FinetuneArgs {
     resume: bool,
     #[arg(long)]
     threads: Option<usize>,
-    /// cpu, or cuda[:N] when built with the `cuda` feature.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// cpu, or cuda[:N] when built with the `cuda` feature. Default: cpu; in a data-parallel world (--world-size),
+    /// cuda:$LOCAL_RANK when that variable is set, else cuda:RANK.
+    #[arg(long)]
+    device: Option<String>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Data-parallel training: the number of processes (one per GPU; needs the `cuda` feature). Each accumulates
+    /// --accumulate clips per step, so a step trains on WORLD_SIZE x ACCUMULATE clips.
+    #[arg(long, default_value_t = 1)]
+    world_size: usize,
+    /// This process's rank in the world, 0..WORLD_SIZE (rank 0 writes every output).
+    #[arg(long, default_value_t = 0)]
+    rank: usize,
+    /// File through which rank 0 hands the NCCL id to the other ranks: a path every rank sees (a shared
+    /// filesystem across nodes) that does not exist yet; rank 0 removes it once the world is connected.
+    #[arg(long)]
+    rendezvous: Option<PathBuf>,
+}
+
+/// The world this process trains in: one process, or (with the `cuda` feature) one NCCL rank.
+fn finetune_world(a: &FinetuneArgs, device: &candle_core::Device) -> Result<Box<dyn nodrift3r::train::distributed::Collective>> {
+    if a.world_size <= 1 {
+        anyhow::ensure!(a.world_size == 1, "--world-size must be at least 1");
+        anyhow::ensure!(a.rank == 0, "--rank {} needs --world-size above it", a.rank);
+        anyhow::ensure!(a.rendezvous.is_none(), "--rendezvous is for data-parallel runs (--world-size > 1)");
+        return Ok(Box::new(nodrift3r::train::distributed::SingleProcess));
+    }
+    anyhow::ensure!(a.rank < a.world_size, "--rank {} is not in a world of {} (0..{})", a.rank, a.world_size, a.world_size);
+    let Some(rendezvous) = &a.rendezvous else {
+        anyhow::bail!("--world-size {} needs --rendezvous FILE (a path every rank sees)", a.world_size)
+    };
+    #[cfg(feature = "cuda")]
+    {
+        anyhow::ensure!(device.is_cuda(), "data-parallel training runs on CUDA devices: pass --device cuda:N");
+        let world = nodrift3r::train::distributed::NcclWorld::new(a.rank, a.world_size, rendezvous, device)?;
+        Ok(Box::new(world))
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        let _ = (rendezvous, device);
+        anyhow::bail!(
+            "--world-size {}: data-parallel training uses NCCL on CUDA GPUs; this binary was built without it \
+             (build with `cargo build --release --features cuda` on a machine with the CUDA toolkit and NCCL)",
+            a.world_size
+        )
+    }
 }
 
 fn finetune(a: FinetuneArgs) -> Result<()> {
-    use nodrift3r::train::finetune::{prepare, run, FinetuneConfig};
+    use nodrift3r::train::finetune::{prepare_distributed, run_distributed, FinetuneConfig};
     set_threads(a.threads)?;
-    let device: ComputeDevice = a.device.parse()?;
+    let device: ComputeDevice = match (&a.device, a.world_size > 1) {
+        (Some(d), _) => d.parse()?,
+        (None, false) => ComputeDevice::Cpu,
+        (None, true) => {
+            let local = std::env::var("LOCAL_RANK").ok().map(|v| v.parse::<usize>()).transpose();
+            ComputeDevice::Cuda(local.context("LOCAL_RANK is not a number")?.unwrap_or(a.rank))
+        }
+    };
+    #[cfg(not(feature = "cuda"))]
+    if a.world_size > 1 {
+        // say why before trying to open a CUDA device this build cannot have
+        finetune_world(&a, &candle_core::Device::Cpu)?;
+    }
+    let candle_device = device.candle()?;
+    let world = finetune_world(&a, &candle_device)?;
     let schedule = nodrift3r::train::viewpoints::ViewpointSchedule {
         curriculum: !a.no_curriculum,
         replay: !a.no_replay,
@@ -223,19 +285,32 @@ fn finetune(a: FinetuneArgs) -> Result<()> {
         sh_degree: a.sh_degree,
         seed: a.seed,
         resume: a.resume,
-        device: device.candle()?,
+        device: candle_device,
     };
     if cfg.out.exists() && !cfg.out.is_dir() {
         anyhow::bail!("output {} exists and is not a directory", cfg.out.display());
     }
-    let (scenes, oracle) = prepare(&cfg)?;
+    let world = world.as_ref();
+    let (scenes, oracle) = prepare_distributed(&cfg, world)?;
     let frames: usize = scenes.iter().map(|s| s.frames.len()).sum();
-    eprintln!("dataset: {} scene(s), {frames} frames", scenes.len());
-    let summary = run(&cfg, &scenes, oracle.as_ref())?;
-    if let Some(r) = &summary.last {
-        eprintln!("last step {}: loss {:.5}, context PSNR {:.2} dB", r.step + 1, r.loss, r.psnr);
+    if world.is_main() {
+        eprintln!("dataset: {} scene(s), {frames} frames", scenes.len());
+        if world.world_size() > 1 {
+            eprintln!(
+                "data-parallel: {} ranks x {} clips = {} clips per step",
+                world.world_size(),
+                cfg.accumulate,
+                world.world_size() * cfg.accumulate
+            );
+        }
     }
-    println!("{}", summary.model_dir.display());
+    let summary = run_distributed(&cfg, &scenes, oracle.as_ref(), world)?;
+    if world.is_main() {
+        if let Some(r) = &summary.last {
+            eprintln!("last step {}: loss {:.5}, context PSNR {:.2} dB", r.step + 1, r.loss, r.psnr);
+        }
+        println!("{}", summary.model_dir.display());
+    }
     Ok(())
 }
 
@@ -348,6 +423,9 @@ struct BenchArgs {
     /// With --train: render on the wgpu adapter instead of the CPU reference.
     #[arg(long)]
     gpu: bool,
+    /// Instead of timing: write the preset with random weights as a model folder (for timing `finetune`).
+    #[arg(long)]
+    write_model: Option<PathBuf>,
 }
 
 fn bench(args: BenchArgs) -> Result<()> {
@@ -358,6 +436,12 @@ fn bench(args: BenchArgs) -> Result<()> {
         .map(|v| v.trim().parse::<usize>().with_context(|| format!("--views: `{v}` is not a number")))
         .collect::<Result<Vec<_>>>()?;
     anyhow::ensure!(views.iter().all(|&v| v > 0), "--views must be positive");
+    if let Some(dir) = &args.write_model {
+        let n = nodrift3r::bench::write_random_model(&args.preset, dir, 0)?;
+        eprintln!("wrote {} with {n} random parameters", args.preset);
+        println!("{}", dir.display());
+        return Ok(());
+    }
     if args.train {
         for row in nodrift3r::bench::run_train_step(&args.preset, &views, args.res, args.gpu)? {
             println!("{}", nodrift3r::bench::format_train_row(&args.preset, &row));
@@ -453,6 +537,45 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
     Ok(())
 }
 
+#[derive(Args)]
+struct MetricsArgs {
+    /// Folder of predicted (rendered) images; paired with --gt by file name without the extension.
+    #[arg(long)]
+    pred: Option<PathBuf>,
+    /// Folder of ground-truth images.
+    #[arg(long)]
+    gt: Option<PathBuf>,
+    /// Predicted cameras.json; paired with --gt-cameras by camera name (the true file's order is the view order).
+    #[arg(long)]
+    pred_cameras: Option<PathBuf>,
+    /// True cameras.json.
+    #[arg(long)]
+    gt_cameras: Option<PathBuf>,
+    /// Write the metrics as JSON to this file.
+    #[arg(short = 'o', long)]
+    output: Option<PathBuf>,
+    /// Skip LPIPS (needs no weights; the lpips values are null).
+    #[arg(long)]
+    no_lpips: bool,
+}
+
+fn metrics(a: MetricsArgs) -> Result<()> {
+    let opts = nodrift3r::eval::metrics_cmd::MetricsOptions {
+        pred: a.pred,
+        gt: a.gt,
+        pred_cameras: a.pred_cameras,
+        gt_cameras: a.gt_cameras,
+        output: a.output,
+        no_lpips: a.no_lpips,
+    };
+    let report = nodrift3r::eval::metrics_cmd::run(&opts)?;
+    print!("{}", report.table());
+    if let Some(out) = &opts.output {
+        eprintln!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -462,6 +585,7 @@ fn main() {
         Command::RgcInit(a) => rgc_init(a),
         Command::Finetune(a) => finetune(a),
         Command::Synthesize(a) => synthesize(a),
+        Command::Metrics(a) => metrics(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

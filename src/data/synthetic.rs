@@ -1,6 +1,8 @@
 //! Scenes with exact ground truth: a room of Gaussians whose walls and floor carry a real photo's colours, rendered
 //! with splat-wgpu along a smooth camera path and written as `cameras.json` + PNG frames (a scene folder the
-//! dataset reader takes). Deterministic from the seed.
+//! dataset reader takes), optionally also as nerfstudio `transforms.json` or a COLMAP text model, with the z-depth
+//! of every pixel (the rendered surface's; the box it approximates is known analytically, `exact_depth`).
+//! Deterministic from the seed.
 
 use std::path::{Path, PathBuf};
 
@@ -117,13 +119,74 @@ pub fn path_pose(path: CameraPath, i: usize, n: usize, rng_phases: &[f64; 6]) ->
     }
 }
 
-/// Renders the scene into `out` (`frame_NNNNN.png` + `cameras.json`) and returns the cameras.
+/// On-disk layout of a generated scene (`cameras.json` is always written: it is the ground truth `eval` reads).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// frames + cameras.json in the scene folder
+    CamerasJson,
+    /// frames + transforms.json (c2w in OpenGL axes) in the scene folder
+    Transforms,
+    /// frames in `images/`, COLMAP text model in `sparse/0/`
+    Colmap,
+}
+
+impl std::str::FromStr for Layout {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Ok(match s {
+            "cameras" => Self::CamerasJson,
+            "transforms" => Self::Transforms,
+            "colmap" => Self::Colmap,
+            _ => anyhow::bail!("unknown layout `{s}` (cameras | transforms | colmap)"),
+        })
+    }
+}
+
+/// The room's box: x in [-2, 2], y in [-1.5, 1] (y down: the floor is y = 1), z in [-2, 4].
+const ROOM_MIN: [f64; 3] = [-2.0, -1.5, -2.0];
+const ROOM_MAX: [f64; 3] = [2.0, 1.0, 4.0];
+
+/// Exact z-depth (camera z of the first surface hit) of every pixel centre, row-major, for a camera inside the room:
+/// the ray leaves the box through the plane with the smallest positive exit distance. The box's open front (z = −2)
+/// has no surface and gives 0.
+pub fn exact_depth(w2c: &Matrix4<f64>, fx: f64, fy: f64, cx: f64, cy: f64, width: usize, height: usize) -> Vec<f32> {
+    let r = w2c.fixed_view::<3, 3>(0, 0).transpose(); // camera -> world rotation
+    let eye = -(r * w2c.fixed_view::<3, 1>(0, 3));
+    let mut out = vec![0f32; width * height];
+    for v in 0..height {
+        for u in 0..width {
+            // unit camera z, so the ray parameter is the z-depth
+            let d = r * Vector3::new((u as f64 + 0.5 - cx) / fx, (v as f64 + 0.5 - cy) / fy, 1.0);
+            let exit = (0..3)
+                .filter(|&k| d[k].abs() > 1e-12)
+                .map(|k| {
+                    let bound = if d[k] > 0.0 { ROOM_MAX[k] } else { ROOM_MIN[k] };
+                    ((bound - eye[k]) / d[k], k, d[k] > 0.0)
+                })
+                .fold((f64::INFINITY, 0, false), |best, c| if c.0 < best.0 { c } else { best });
+            let open_front = exit.1 == 2 && !exit.2;
+            out[v * width + u] = if exit.0.is_finite() && exit.0 > 0.0 && !open_front { exit.0 as f32 } else { 0.0 };
+        }
+    }
+    out
+}
+
+/// Renders the scene into `out` in the cameras.json layout; see [`generate_as`].
 pub fn generate(spec: &SyntheticSpec, out: &Path) -> Result<CameraFile> {
+    generate_as(spec, out, Layout::CamerasJson)
+}
+
+/// Renders the scene into `out` (`frame_NNNNN.png`, `cameras.json`, `depth.safetensors` with one [H, W] f32 z-depth
+/// per frame name: the rendered expected depth, 0 where nothing was hit; and the layout's own camera file) and
+/// returns the cameras.
+pub fn generate_as(spec: &SyntheticSpec, out: &Path, layout: Layout) -> Result<CameraFile> {
     ensure!(spec.frames >= 1 && spec.width > 0 && spec.height > 0, "a synthetic scene needs frames and a size");
     ensure!(spec.fov_deg > 0.0 && spec.fov_deg < 170.0, "field of view {} is not in (0, 170) degrees", spec.fov_deg);
     let texture = image::open(&spec.texture).with_context(|| format!("cannot read the texture {}", spec.texture.display()))?.to_rgb8();
     let scene = room(&texture, spec.resolution);
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let frames_dir = if layout == Layout::Colmap { out.join("images") } else { out.to_path_buf() };
+    std::fs::create_dir_all(&frames_dir).with_context(|| format!("cannot create {}", frames_dir.display()))?;
+    let mut depths = std::collections::HashMap::new();
     let mut rng = StdRng::seed_from_u64(spec.seed);
     let phases: [f64; 6] = std::array::from_fn(|_| rng.random_range(0.0..std::f64::consts::TAU));
     let fx = spec.width as f64 / 2.0 / (spec.fov_deg.to_radians() / 2.0).tan();
@@ -150,12 +213,26 @@ pub fn generate(spec: &SyntheticSpec, out: &Path) -> Result<CameraFile> {
             width: spec.width,
             height: spec.height,
         };
-        let img = crate::render::to_image(&splat_wgpu::cpu::render(&scene, &cam, &options)?);
-        let dest = out.join(format!("{}.png", rec.name));
+        let rendered = splat_wgpu::cpu::render(&scene, &cam, &options)?;
+        let img = crate::render::to_image(&rendered);
+        let dest = frames_dir.join(format!("{}.png", rec.name));
         write_atomically(&dest, |tmp| Ok(img.save_with_format(tmp, image::ImageFormat::Png)?))?;
+        let (w, h) = (spec.width as usize, spec.height as usize);
+        // the depth the images show: the rendered surface's expected depth (see `exact_depth` for how close to the
+        // box's planes it lies)
+        let depth = rendered.expected_depth();
+        depths.insert(rec.name.clone(), candle_core::Tensor::from_vec(depth, (h, w), &candle_core::Device::Cpu)?);
         cameras.push(rec);
     }
     let file = CameraFile { cameras };
+    write_atomically(&out.join("depth.safetensors"), |tmp| Ok(candle_core::safetensors::save(&depths, tmp)?))?;
+    match layout {
+        Layout::CamerasJson => {}
+        Layout::Transforms => {
+            crate::export::scene_files::write_transforms(&out.join("transforms.json"), &file.cameras, |c| format!("{}.png", c.name), 1.0)?
+        }
+        Layout::Colmap => crate::export::scene_files::write_colmap_text(&out.join("sparse/0"), &file.cameras, |c| format!("{}.png", c.name))?,
+    }
     write_atomically(&out.join("cameras.json"), |tmp| Ok(std::fs::write(tmp, serde_json::to_string_pretty(&file)?)?))?;
     Ok(file)
 }
@@ -163,6 +240,37 @@ pub fn generate(spec: &SyntheticSpec, out: &Path) -> Result<CameraFile> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_rendered_room_lies_on_the_exact_box() {
+        let texture = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([(x * 4) as u8, (y * 5) as u8, 128]));
+        let scene = room(&texture, 80);
+        let (w, h, f) = (48usize, 36usize, 30.0);
+        for w2c in [Matrix4::identity(), path_pose(CameraPath::Forward, 3, 10, &[0.0; 6])] {
+            let cam = Camera {
+                w2c: std::array::from_fn(|r| std::array::from_fn(|c| w2c[(r, c)] as f32)),
+                fx: f,
+                fy: f,
+                cx: 24.0,
+                cy: 18.0,
+                width: w as u32,
+                height: h as u32,
+            };
+            let out = splat_wgpu::cpu::render(&scene, &cam, &RenderOptions::default()).unwrap();
+            let rendered = out.expected_depth();
+            let exact = exact_depth(&w2c, f as f64, f as f64, 24.0, 18.0, w, h);
+            let mut errs: Vec<f64> =
+                (0..w * h).filter(|&i| exact[i] > 0.0).map(|i| ((rendered[i] - exact[i]) / exact[i]) as f64).collect();
+            assert!(errs.len() > w * h * 3 / 4, "most pixels see a wall");
+            errs.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            // opaque Gaussians of 0.7 x spacing make a surface about 3 sigma thick where it is seen at a grazing angle:
+            // rendered depths lie a few per cent in front of the planes, never behind them
+            assert!(errs[errs.len() / 2].abs() < 0.1 && errs[errs.len() - 1] < 1e-3, "relative errors {:?}", (errs[0], errs[errs.len() / 2], errs[errs.len() - 1]));
+        }
+        // the back wall seen head-on sits on its plane
+        let out = splat_wgpu::cpu::render(&scene, &Camera { w2c: Matrix4::<f32>::identity().into(), fx: f, fy: f, cx: 24.0, cy: 18.0, width: w as u32, height: h as u32 }, &RenderOptions::default()).unwrap();
+        assert!((out.expected_depth()[18 * w + 24] - 4.0).abs() < 1e-4);
+    }
 
     #[test]
     fn cameras_look_where_they_should() {

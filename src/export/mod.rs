@@ -5,6 +5,7 @@ pub mod cameras;
 pub mod gaussians;
 pub mod npz;
 pub mod points;
+pub mod scene_files;
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};

@@ -21,3 +21,4 @@ pub mod pipeline;
 pub mod render;
 pub mod train;
 pub mod data;
+pub mod eval;

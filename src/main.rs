@@ -32,6 +32,9 @@ enum Command {
     /// Image metrics (PSNR, SSIM, LPIPS) of predicted views against ground truth, and/or pose metrics (AUC, RRA/RTA,
     /// ATE) of predicted cameras against true ones.
     Metrics(MetricsArgs),
+    /// Evaluate models on posed scenes at several view counts: pose accuracy (both protocols), rendering quality of
+    /// held-out views, depth accuracy; writes metrics.json, table.md, drift.png and the renders.
+    Eval(EvalArgs),
 }
 
 #[derive(Args)]
@@ -538,6 +541,81 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
 }
 
 #[derive(Args)]
+struct EvalArgs {
+    /// Model folder or HF repo id; repeat for a comparison (one line per model in drift.png).
+    #[arg(long, required = true)]
+    model: Vec<String>,
+    /// Scene folders, folders of scenes or list files (the formats `finetune` reads).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Comma list of context-view counts.
+    #[arg(long, default_value = "6,12,24")]
+    views: String,
+    /// Held-out target views per scene and view count.
+    #[arg(long, default_value_t = 4)]
+    targets: usize,
+    #[arg(long, default_value_t = 224)]
+    res: usize,
+    #[arg(long, default_value = "upper_bound_resize")]
+    resize: String,
+    /// aligned (true target poses through the context cameras' Sim(3)) | refine (then optimised photometrically)
+    #[arg(long, default_value = "aligned")]
+    target_cameras: String,
+    /// Iterations of the target-pose refinement.
+    #[arg(long, default_value_t = 100)]
+    refine_steps: usize,
+    /// Skip LPIPS (PSNR and SSIM only).
+    #[arg(long)]
+    no_lpips: bool,
+    /// Rasterizer: auto | gpu | cpu
+    #[arg(long, default_value = "auto")]
+    renderer: String,
+    #[arg(short, long)]
+    output: PathBuf,
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    use nodrift3r::eval::benchmark::{run, EvalConfig};
+    set_threads(a.threads)?;
+    let views = a
+        .views
+        .split(',')
+        .map(|v| v.trim().parse::<usize>().with_context(|| format!("--views: `{v}` is not a number")))
+        .collect::<Result<Vec<_>>>()?;
+    anyhow::ensure!(views.iter().all(|&v| v >= 2), "--views: every count must be at least 2");
+    anyhow::ensure!(a.res >= 14, "--res must be at least 14");
+    if a.output.exists() && !a.output.is_dir() {
+        anyhow::bail!("output {} exists and is not a directory", a.output.display());
+    }
+    let device: ComputeDevice = a.device.parse()?;
+    let cfg = EvalConfig {
+        models: a.model,
+        views: views.clone(),
+        targets: a.targets,
+        res: a.res,
+        resize: a.resize.parse()?,
+        route: a.target_cameras.parse()?,
+        refine: nodrift3r::eval::refine::RefineOptions { iterations: a.refine_steps, ..Default::default() },
+        lpips: !a.no_lpips,
+        backend: nodrift3r::train::finetune::make_renderer(a.renderer.parse()?)?,
+        out: a.output,
+        seed: a.seed,
+    };
+    let scenes = nodrift3r::data::dataset::load_dataset(&a.data)?;
+    nodrift3r::data::dataset::validate(&scenes, *views.iter().min().unwrap())?;
+    let results = run(&cfg, &scenes, device)?;
+    print!("{}", nodrift3r::eval::benchmark::table(&cfg, &results));
+    eprintln!("wrote {}", cfg.out.join("metrics.json").display());
+    Ok(())
+}
+
+#[derive(Args)]
 struct MetricsArgs {
     /// Folder of predicted (rendered) images; paired with --gt by file name without the extension.
     #[arg(long)]
@@ -586,6 +664,7 @@ fn main() {
         Command::Finetune(a) => finetune(a),
         Command::Synthesize(a) => synthesize(a),
         Command::Metrics(a) => metrics(a),
+        Command::Eval(a) => eval(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

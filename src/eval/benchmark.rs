@@ -319,7 +319,16 @@ pub fn run(cfg: &EvalConfig, scenes: &[Scene], device: ComputeDevice) -> Result<
 
 /// Short unique labels: the model folders' names (or repo ids), numbered when they repeat.
 pub fn model_labels(models: &[String]) -> Vec<String> {
-    let base: Vec<String> = models.iter().map(|m| Path::new(m).file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| m.clone())).collect();
+    // a fine-tuning run's OUT/model is named after its run folder
+    let name = |m: &String| {
+        let p = Path::new(m.trim_end_matches('/'));
+        let leaf = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| m.clone());
+        match p.parent().and_then(|q| q.file_name()) {
+            Some(parent) if leaf == "model" => parent.to_string_lossy().into_owned(),
+            _ => leaf,
+        }
+    };
+    let base: Vec<String> = models.iter().map(name).collect();
     base.iter()
         .enumerate()
         .map(|(i, b)| if base.iter().filter(|x| *x == b).count() > 1 { format!("{b}#{}", i + 1) } else { b.clone() })

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# The paper's ablations at toy scale, reproducibly (README "Drift benchmark at toy scale").
+#
+#   scripts/ablations.sh [OUT]        (default OUT=out/ablations; about 20-40 min on 2 cores)
+#
+# 1. Synthetic data with exact cameras and depth (`nodrift3r synthesize`): 6 training walks/orbits/drifts of 96
+#    frames and 3 long evaluation trajectories of 160 frames, 112x84, textured with the bundled photos.
+# 2. The bundled tiny any-view model (random weights) fine-tuned with the same steps and seed in five variants: the
+#    full objective, without the ray loss, without the RGB loss, without replay, and without the curriculum.
+# 3. `nodrift3r eval` of the base model and the five variants at 6, 12, 24 and 48 views: OUT/eval/{table.md,
+#    metrics.json, drift.png}.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:-out/ablations}
+steps=${STEPS:-300}
+bin=target/release/nodrift3r
+cargo build --release --quiet
+mkdir -p "$out"
+
+i=0
+for path in forward orbit drift; do
+  for seed in 1 2; do
+    tex=fixtures/examples/view_$(( i % 3 )).jpg
+    [[ -f "$out/train/$path-$seed/cameras.json" ]] ||
+      $bin synthesize -o "$out/train/$path-$seed" --frames 96 --size 112x84 --path "$path" --seed "$seed" --texture "$tex" --density 120 >/dev/null
+    i=$(( i + 1 ))
+  done
+done
+for path in forward orbit drift; do
+  [[ -f "$out/test/$path/cameras.json" ]] ||
+    $bin synthesize -o "$out/test/$path" --frames 160 --size 112x84 --path "$path" --seed 11 --texture fixtures/examples/view_1.jpg --density 120 >/dev/null
+done
+
+base=fixtures/da3/swiglu
+common=(--model "$base" --data "$out/train" --steps "$steps" --views 2-6 --targets 2 --res 112 --renderer cpu
+        --lr 1e-3 --backbone-lr-scale 0.5 --warmup 10 --save-every "$steps" --val-every 100 --seed 7)
+run() {  # name, extra options...
+  local name=$1; shift
+  [[ -f "$out/runs/$name/model/config.json" ]] || $bin finetune "${common[@]}" -o "$out/runs/$name" "$@" >/dev/null
+}
+run full
+run no-ray --ray-weight 0
+run no-rgb --mse-weight 0 --lpips-weight 0
+run no-replay --no-replay
+run no-curriculum --no-curriculum
+
+$bin rgc-init --model "$base" -o "$out/runs/base-rgc" --seed 7 >/dev/null
+$bin eval --model "$out/runs/base-rgc" --model "$out/runs/full/model" --model "$out/runs/no-ray/model" \
+  --model "$out/runs/no-rgb/model" --model "$out/runs/no-replay/model" --model "$out/runs/no-curriculum/model" \
+  --data "$out/test" --views 6,12,24,48 --targets 4 --res 112 --renderer cpu -o "$out/eval"
+echo "wrote $out/eval/table.md and $out/eval/drift.png"

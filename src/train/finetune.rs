@@ -5,6 +5,9 @@
 //! propagate through the checkpointed network and the rasterizer, and take an AdamW step (backbone and heads in two
 //! groups, warm-up + cosine, global-norm clipping, accumulation). Every `save_every` steps a checkpoint; at the end
 //! `OUT/model/` (config.json + model.safetensors), a normal RGC model folder.
+//!
+//! [`run_distributed`] is the same loop as one rank of a data-parallel world (`train::distributed`): each rank
+//! draws its share of the step's clips, the gradients are summed over the ranks, and every rank takes the step.
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -16,6 +19,7 @@ use candle_core::{DType, Device, Tensor};
 use rand::Rng;
 use serde_json::json;
 
+use super::distributed::{agree, Collective, SingleProcess};
 use super::lpips::{Lpips, Net};
 use super::objective::{Clip, Objective, RenderIntrinsics, Targets};
 use super::optimizer::{accumulate, named_gradients, AdamW, Gradients, Group, LrSchedule};
@@ -131,11 +135,13 @@ pub struct FinetuneConfig {
 }
 
 /// The settings a resumed run must share with the one it continues (the rest, e.g. `--steps`, may change).
-fn run_fingerprint(c: &FinetuneConfig) -> serde_json::Value {
+/// `accumulate` is the effective one, clips per step over the whole world (W·A): a run may resume on another
+/// number of GPUs as long as W·A stays the same, and then draws the same clips.
+fn run_fingerprint(c: &FinetuneConfig, world_size: usize) -> serde_json::Value {
     json!({
         "model": c.model, "data": c.data, "views": [c.views.min, c.views.max], "targets": c.targets, "res": c.res,
         "resize": c.resize.name(), "lr": c.lr, "backbone_lr_scale": c.backbone_lr_scale, "weight_decay": c.weight_decay,
-        "warmup": c.warmup, "accumulate": c.accumulate, "freeze": format!("{:?}", c.freeze),
+        "warmup": c.warmup, "accumulate": c.accumulate * world_size, "freeze": format!("{:?}", c.freeze),
         "weights": [c.weights.mse, c.weights.lpips, c.weights.cam, c.weights.ray], "seed": c.seed,
         "curriculum": c.schedule.curriculum, "replay": c.schedule.replay, "g_max": c.schedule.g_max,
     })
@@ -196,7 +202,8 @@ fn load_trainee(cfg: &FinetuneConfig) -> Result<Trainee> {
     Ok(Trainee { model, vars, config_json })
 }
 
-fn make_renderer(choice: RendererChoice) -> Result<RasterBackend> {
+/// The rasterizer backend a `--renderer` choice gives (auto: the GPU adapter, else the CPU with a warning).
+pub fn make_renderer(choice: RendererChoice) -> Result<RasterBackend> {
     Ok(match choice {
         RendererChoice::Cpu => RasterBackend::CpuF32,
         RendererChoice::Gpu => RasterBackend::Gpu(Arc::new(splat_wgpu::Renderer::new()?)),
@@ -211,11 +218,19 @@ fn make_renderer(choice: RendererChoice) -> Result<RasterBackend> {
 }
 
 /// One drawn clip: which scene and frames, and why this interval.
-struct Draw {
-    scene: usize,
-    frames: ClipFrames,
-    source: IntervalSource,
-    threshold: f64,
+#[derive(Clone, Debug, PartialEq)]
+pub struct Draw {
+    pub scene: usize,
+    pub frames: ClipFrames,
+    pub source: IntervalSource,
+    pub threshold: f64,
+}
+
+/// The draw group (`step_rng`'s `sub`) of micro-step `micro` on rank `rank` when every rank accumulates
+/// `accumulate` clips: `rank * accumulate + micro`. Rank r of a world of W takes groups rA..rA+A-1 of the W·A
+/// groups a single process accumulating W·A clips draws from, so the world trains on the same clips.
+pub fn shard_sub(rank: usize, accumulate: usize, micro: usize) -> u64 {
+    (rank * accumulate + micro) as u64
 }
 
 fn draw_clip(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle, step: usize, sub: u64) -> Result<Draw> {
@@ -228,6 +243,12 @@ fn draw_clip(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle
     Ok(Draw { scene, frames, source: choice.source, threshold: choice.threshold })
 }
 
+/// The clips rank `rank` trains on in step `step`, one per micro-step (`cfg.accumulate` of them), as the training
+/// loop draws them (see [`shard_sub`]).
+pub fn rank_draws(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle, step: usize, rank: usize) -> Result<Vec<Draw>> {
+    (0..cfg.accumulate).map(|m| draw_clip(cfg, scenes, oracle, step, shard_sub(rank, cfg.accumulate, m))).collect()
+}
+
 fn scalar(t: &Tensor) -> Result<f64> {
     Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
 }
@@ -237,20 +258,86 @@ fn psnr_of(rendered: &Tensor, target: &Tensor) -> Result<f64> {
     Ok(-10.0 * m.max(1e-12).log10())
 }
 
-/// Runs (or continues, with `resume`) a fine-tuning run on already loaded and validated scenes.
+/// Runs (or continues, with `resume`) a fine-tuning run on already loaded and validated scenes, in one process.
 pub fn run(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle) -> Result<FinetuneSummary> {
+    run_distributed(cfg, scenes, oracle, &SingleProcess)
+}
+
+/// A 52-bit digest (exact in an f64) of the options every rank of a world must share (FNV-1a).
+fn options_digest(cfg: &FinetuneConfig) -> u64 {
+    let text = format!("{} {} {} {} {}", run_fingerprint(cfg, 1), cfg.steps, cfg.save_every, cfg.val_every, cfg.final_lr_factor);
+    let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    h >> 12
+}
+
+/// Gives every rank rank 0's weights (all of them, trained or frozen) and, after a resume (`start > 0`), its
+/// optimizer moments and step count: the ranks start identical by construction, whatever each loaded.
+fn sync_from_main(world: &dyn Collective, vars: &TrainableVars, opt: &mut AdamW, start: usize) -> Result<()> {
+    let named = vars.named();
+    let mut weights: Gradients = named.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())).collect();
+    world.broadcast_from_main(&mut weights)?;
+    let main = world.is_main();
+    if !main {
+        for (n, v) in &named {
+            v.set(&weights[n])?;
+        }
+    }
+    if start > 0 {
+        let mut moments = opt.state_tensors();
+        world.broadcast_from_main(&mut moments)?;
+        if !main {
+            opt.load_state(&moments, start)?;
+        }
+    }
+    Ok(())
+}
+
+/// [`run`] as one rank of a data-parallel world (see `train::distributed`). Every rank holds the whole model and
+/// draws `cfg.accumulate` clips per step ([`rank_draws`]); the gradients are summed over the world and scaled by
+/// 1/(W·A), so each optimizer step is the one a single process accumulating W·A clips takes, on the same clips.
+/// Rank 0 alone touches `cfg.out`: it reads the checkpoint to resume from (and hands weights and moments to the
+/// others), writes log.jsonl, curves, validation images, checkpoints and `OUT/model/`; the other ranks only read
+/// `OUT/init/` when rank 0 made an RGC model of a DA3 one there. After every step the ranks agree on whether each
+/// succeeded, so an error on one rank stops all of them at the same step. The summary's `last` record is rank 0's
+/// on rank 0 (other ranks report their own first clip of the step in it).
+pub fn run_distributed(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle, world: &dyn Collective) -> Result<FinetuneSummary> {
     ensure!(!scenes.is_empty(), "the dataset has no scenes");
     ensure!(cfg.steps > 0, "--steps must be positive");
     ensure!(cfg.accumulate >= 1, "--accumulate must be at least 1");
     ensure!(cfg.save_every >= 1, "--save-every must be at least 1");
-    std::fs::create_dir_all(&cfg.out).with_context(|| format!("cannot create {}", cfg.out.display()))?;
-    register_fonts();
+    let (rank, size) = (world.rank(), world.world_size());
+    ensure!(size >= 1 && rank < size, "rank {rank} in a world of {size}");
+    let main = world.is_main();
     let ckpt_root = cfg.out.join("checkpoints");
-    if !cfg.resume && !state::list(&ckpt_root)?.is_empty() {
-        bail!("{} already holds checkpoints: pass --resume to continue that run, or choose another -o", ckpt_root.display());
+    let setup = || -> Result<()> {
+        if main {
+            std::fs::create_dir_all(&cfg.out).with_context(|| format!("cannot create {}", cfg.out.display()))?;
+            register_fonts();
+            if !cfg.resume && !state::list(&ckpt_root)?.is_empty() {
+                bail!("{} already holds checkpoints: pass --resume to continue that run, or choose another -o", ckpt_root.display());
+            }
+        }
+        Ok(())
+    };
+    agree(world, setup(), "setting up the output folder on rank 0")?;
+    if size > 1 {
+        // every rank must run the same loop (the same steps, clips and collectives): compare the options
+        let mut seen = vec![0f64; size];
+        seen[rank] = options_digest(cfg) as f64;
+        world.all_reduce_stats(&mut seen)?;
+        if let Some(r) = (1..size).find(|&r| seen[r] != seen[0]) {
+            bail!("rank {r} was started with other training options than rank 0: start every rank with the same ones (only --rank differs)");
+        }
     }
 
-    let trainee = load_trainee(cfg)?;
+    // rank 0 first: it may have to make the RGC model under OUT/init/ that the others then load
+    let first = if main { load_trainee(cfg).map(Some) } else { Ok(None) };
+    let first = agree(world, first, "loading the model on rank 0")?;
+    let loaded = match first {
+        Some(t) => Ok(t),
+        None => load_trainee(cfg),
+    };
+    let trainee = agree(world, loaded, "loading the model")?;
     let groups = vec![
         Group { name: "backbone".into(), lr: cfg.lr * cfg.backbone_lr_scale, weight_decay: cfg.weight_decay },
         Group { name: "heads".into(), lr: cfg.lr, weight_decay: cfg.weight_decay },
@@ -274,37 +361,53 @@ pub fn run(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle) 
     let trained = opt.params();
     let trained_vars: Vec<candle_core::Var> = trained.iter().map(|(_, v)| v.clone()).collect();
 
-    let fingerprint = run_fingerprint(cfg);
-    let resumed = if cfg.resume { state::restore_latest(&ckpt_root, &trainee.vars, &mut opt)? } else { None };
-    if let Some(s) = &resumed {
-        if s.run != fingerprint {
-            bail!(
-                "{}: the checkpoint was written by a run with other settings ({}); resume with the same options",
-                ckpt_root.display(),
-                s.run
-            );
+    let fingerprint = run_fingerprint(cfg, size);
+    let restored = if main && cfg.resume { state::restore_latest(&ckpt_root, &trainee.vars, &mut opt) } else { Ok(None) };
+    let restored = restored.and_then(|s| match s {
+        Some(s) if s.run != fingerprint => bail!(
+            "{}: the checkpoint was written by a run with other settings ({}); resume with the same options",
+            ckpt_root.display(),
+            s.run
+        ),
+        s => Ok(s),
+    });
+    let resumed = agree(world, restored, "restoring the checkpoint on rank 0")?;
+    if main {
+        if let Some(s) = &resumed {
+            eprintln!("resuming after step {} from {}", s.step, ckpt_root.display());
+        } else if cfg.resume {
+            eprintln!("--resume: no checkpoint in {}, starting from step 0", ckpt_root.display());
         }
-        eprintln!("resuming after step {} from {}", s.step, ckpt_root.display());
-    } else if cfg.resume {
-        eprintln!("--resume: no checkpoint in {}, starting from step 0", ckpt_root.display());
     }
-    let start = resumed.as_ref().map(|s| s.step).unwrap_or(0);
-    let (mut log, mut records) = StepLog::open(&cfg.out.join("log.jsonl"), Some(start.saturating_sub(1)).filter(|_| start > 0))?;
+    let mut start = [resumed.as_ref().map(|s| s.step).unwrap_or(0) as f64];
+    world.all_reduce_stats(&mut start)?; // only rank 0 contributes
+    let start = start[0] as usize;
+    if size > 1 {
+        sync_from_main(world, &trainee.vars, &mut opt, start)?;
+    }
+    let opened = if main {
+        StepLog::open(&cfg.out.join("log.jsonl"), Some(start.saturating_sub(1)).filter(|_| start > 0)).map(|(l, r)| (Some(l), r))
+    } else {
+        Ok((None, Vec::new()))
+    };
+    let (mut log, mut records) = agree(world, opened, "opening the log on rank 0")?;
 
     let lpips = if cfg.weights.lpips > 0.0 {
-        Some(Lpips::load_default(cfg.lpips_net, &cfg.device).context("the LPIPS term needs its weights (or pass --lpips-weight 0)")?)
+        Some(Lpips::load_default(cfg.lpips_net, &cfg.device).context("the LPIPS term needs its weights (or pass --lpips-weight 0)"))
     } else {
         None
     };
-    let objective = Objective {
-        weights: cfg.weights,
-        renderer: SplatRenderer { backend: make_renderer(cfg.renderer)?, options: Default::default(), width: 0, height: 0 },
-        lpips,
-    };
+    let objective = agree(world, lpips.transpose().and_then(|lpips| Ok((lpips, make_renderer(cfg.renderer)?))), "setting up the objective")
+        .map(|(lpips, backend)| Objective {
+            weights: cfg.weights,
+            renderer: SplatRenderer { backend, options: Default::default(), width: 0, height: 0 },
+            lpips,
+        })?;
     let schedule = LrSchedule { warmup: cfg.warmup, total: cfg.steps, final_factor: cfg.final_lr_factor };
-    let bar = progress_bar(cfg.steps, start);
-    let mut last_good = state::list(&ckpt_root)?.pop().map(|(_, p)| p);
+    let bar = if main { progress_bar(cfg.steps, start) } else { None };
+    let mut last_good = if main { state::list(&ckpt_root).ok().and_then(|mut l| l.pop()).map(|(_, p)| p) } else { None };
     let mut warned_missing = false;
+    let clips = (size * cfg.accumulate) as f64;
 
     for step in start..cfg.steps {
         let t0 = Instant::now();
@@ -313,49 +416,73 @@ pub fn run(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle) 
         let mut has = [false; 3]; // lpips, cam, ray
         let mut psnr = 0.0;
         let mut first: Option<(Draw, ClipTensors, Tensor)> = None;
-        for micro in 0..cfg.accumulate {
-            let draw = draw_clip(cfg, scenes, oracle, step, micro as u64)?;
-            let scene = &scenes[draw.scene];
-            let clip = load_clip(scene, &draw.frames, cfg.res, cfg.resize, DType::F32, &cfg.device)?;
-            let kept = || last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into());
-            // a diverged model fails either here (e.g. non-finite cameras reach the rasterizer) or in the loss
-            let terms = objective.evaluate(&trainee.model, &as_objective_clip(&clip), &RenderIntrinsics::Predicted).map_err(|e| {
-                anyhow::anyhow!(
-                    "step {step} failed on scene `{}` (frames {:?}): {e:#}; stopped. Last good checkpoint: {}",
-                    scene.name,
-                    draw.frames.context,
-                    kept()
-                )
-            })?;
-            let total = scalar(&terms.total)?;
-            if !total.is_finite() {
-                bail!(
-                    "step {step}: the loss is {total} on scene `{}` (frames {:?}); stopped. Last good checkpoint: {}",
-                    scene.name,
-                    draw.frames.context,
-                    kept()
-                );
-            }
-            let store = backward(&terms.total, &trained_vars)?;
-            accumulate(&mut grads, named_gradients(&store, &trained))?;
-            let opt_val = |t: &Option<Tensor>| -> Result<Option<f64>> { t.as_ref().map(scalar).transpose() };
-            let (lp, cam, ray) = (opt_val(&terms.lpips)?, opt_val(&terms.cam)?, opt_val(&terms.ray)?);
-            let mse = scalar(&terms.mse)?;
-            sums[0] += total;
-            sums[1] += cfg.weights.mse * mse + cfg.weights.lpips * lp.unwrap_or(0.0);
-            sums[2] += mse;
-            for (i, v) in [lp, cam, ray].into_iter().enumerate() {
-                if let Some(v) = v {
-                    sums[3 + i] += v;
-                    has[i] = true;
+        let kept = |last_good: &Option<PathBuf>| last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into());
+        let mut micro_steps = || -> Result<()> {
+            for micro in 0..cfg.accumulate {
+                let draw = draw_clip(cfg, scenes, oracle, step, shard_sub(rank, cfg.accumulate, micro))?;
+                let scene = &scenes[draw.scene];
+                let clip = load_clip(scene, &draw.frames, cfg.res, cfg.resize, DType::F32, &cfg.device)?;
+                let on_rank = if size > 1 { format!(" (rank {rank})") } else { String::new() };
+                // a diverged model fails either here (e.g. non-finite cameras reach the rasterizer) or in the loss
+                let terms = objective.evaluate(&trainee.model, &as_objective_clip(&clip), &RenderIntrinsics::Predicted).map_err(|e| {
+                    anyhow::anyhow!(
+                        "step {step} failed on scene `{}` (frames {:?}){on_rank}: {e:#}; stopped. Last good checkpoint: {}",
+                        scene.name,
+                        draw.frames.context,
+                        kept(&last_good)
+                    )
+                })?;
+                let total = scalar(&terms.total)?;
+                if !total.is_finite() {
+                    bail!(
+                        "step {step}: the loss is {total} on scene `{}` (frames {:?}){on_rank}; stopped. Last good checkpoint: {}",
+                        scene.name,
+                        draw.frames.context,
+                        kept(&last_good)
+                    );
+                }
+                let store = backward(&terms.total, &trained_vars)?;
+                accumulate(&mut grads, named_gradients(&store, &trained))?;
+                let opt_val = |t: &Option<Tensor>| -> Result<Option<f64>> { t.as_ref().map(scalar).transpose() };
+                let (lp, cam, ray) = (opt_val(&terms.lpips)?, opt_val(&terms.cam)?, opt_val(&terms.ray)?);
+                let mse = scalar(&terms.mse)?;
+                sums[0] += total;
+                sums[1] += cfg.weights.mse * mse + cfg.weights.lpips * lp.unwrap_or(0.0);
+                sums[2] += mse;
+                for (i, v) in [lp, cam, ray].into_iter().enumerate() {
+                    if let Some(v) = v {
+                        sums[3 + i] += v;
+                        has[i] = true;
+                    }
+                }
+                psnr += psnr_of(&terms.rendered.narrow(0, 0, terms.context_views)?, &clip.rgb)?;
+                if micro == 0 {
+                    first = Some((draw, clip, terms.rendered));
                 }
             }
-            psnr += psnr_of(&terms.rendered.narrow(0, 0, terms.context_views)?, &clip.rgb)?;
-            if micro == 0 {
-                first = Some((draw, clip, terms.rendered));
+            Ok(())
+        };
+        let outcome = micro_steps();
+        agree(world, outcome, &format!("step {step}; stopped. Last good checkpoint: {}", kept(&last_good)))?;
+        if size > 1 {
+            // the world's loss terms (summed in rank order), and which parameters got a gradient anywhere: a rank
+            // whose clips gave one none joins the sum with zeros, so every rank reduces the same tensors
+            let mut stats: Vec<f64> = sums.to_vec();
+            stats.extend(has.iter().map(|&h| h as u8 as f64));
+            stats.push(psnr);
+            stats.extend(trained.iter().map(|(n, _)| grads.contains_key(n) as u8 as f64));
+            world.all_reduce_stats(&mut stats)?;
+            sums.copy_from_slice(&stats[..6]);
+            has.iter_mut().zip(&stats[6..9]).for_each(|(h, &s)| *h = s > 0.0);
+            psnr = stats[9];
+            for ((name, var), &got) in trained.iter().zip(&stats[10..]) {
+                if got > 0.0 && !grads.contains_key(name) {
+                    grads.insert(name.clone(), var.as_tensor().zeros_like()?);
+                }
             }
+            world.all_reduce_sum(&mut grads).with_context(|| format!("step {step}: summing the gradients over the world"))?;
         }
-        if !warned_missing {
+        if main && !warned_missing {
             let missing = opt.missing_gradients(&grads);
             if !missing.is_empty() {
                 eprintln!("note: {} trained tensors get no gradient from this objective (e.g. `{}`)", missing.len(), missing[0]);
@@ -363,9 +490,8 @@ pub fn run(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle) 
             warned_missing = true;
         }
         let factor = schedule.factor(step);
-        let stats = opt.step(&grads, factor, 1.0 / cfg.accumulate as f64, cfg.clip_grad)
-            .with_context(|| format!("step {step}: the optimizer step failed"))?;
-        let n = cfg.accumulate as f64;
+        let stats = opt.step(&grads, factor, 1.0 / clips, cfg.clip_grad).with_context(|| format!("step {step}: the optimizer step failed"))?;
+        let n = clips;
         let (draw, clip, rendered) = first.expect("at least one micro-step");
         let record = StepRecord {
             step,
@@ -386,30 +512,49 @@ pub fn run(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle) 
             grad_norm: stats.grad_norm,
             seconds: t0.elapsed().as_secs_f64(),
         };
-        log.append(&record)?;
-        report_progress(&bar, &record, cfg.steps);
-        records.push(record);
         let done = step + 1;
-        if (cfg.val_every > 0 && done % cfg.val_every == 0) || done == cfg.steps {
-            let mut all = clip.rgb.clone();
-            if let Some(t) = &clip.targets {
-                all = Tensor::cat(&[all, t.rgb.clone()], 0)?;
+        let save_due = done % cfg.save_every == 0 || done == cfg.steps;
+        // rank 0's writes; the others wait here (also around every checkpoint) and learn whether they failed
+        let mut writes = || -> Result<()> {
+            let Some(log) = log.as_mut() else { return Ok(()) };
+            log.append(&record)?;
+            report_progress(&bar, &record, cfg.steps);
+            records.push(record.clone());
+            if (cfg.val_every > 0 && done % cfg.val_every == 0) || done == cfg.steps {
+                let mut all = clip.rgb.clone();
+                if let Some(t) = &clip.targets {
+                    all = Tensor::cat(&[all, t.rgb.clone()], 0)?;
+                }
+                save_validation(&clip.rgb, &rendered, &all, &cfg.out.join("val").join(format!("step-{done}.png")))?;
             }
-            save_validation(&clip.rgb, &rendered, &all, &cfg.out.join("val").join(format!("step-{done}.png")))?;
-        }
-        if done % cfg.save_every == 0 || done == cfg.steps {
-            let st = CheckpointState { step: done, seed: cfg.seed, run: fingerprint.clone() };
-            last_good = Some(state::save(&ckpt_root, &trainee.vars, &opt, &st, cfg.keep_checkpoints)?);
-            plot_curves(&records, &cfg.out.join("curves.png"))?;
+            if save_due {
+                let st = CheckpointState { step: done, seed: cfg.seed, run: fingerprint.clone() };
+                last_good = Some(state::save(&ckpt_root, &trainee.vars, &opt, &st, cfg.keep_checkpoints)?);
+                plot_curves(&records, &cfg.out.join("curves.png"))?;
+            }
+            Ok(())
+        };
+        let written = writes();
+        agree(world, written, &format!("step {step}: writing the log or checkpoint on rank 0"))?;
+        if !main {
+            if save_due {
+                last_good = Some(ckpt_root.join(format!("step-{done:07}"))); // rank 0 wrote it (state::save's name)
+            }
+            records.clear();
+            records.push(record);
         }
     }
     if let Some(b) = &bar {
         b.finish();
     }
     let model_dir = cfg.out.join("model");
-    write_model(&model_dir, &trainee.vars, &trainee.config_json)?;
-    plot_curves(&records, &cfg.out.join("curves.png"))?;
-    Ok(FinetuneSummary { steps_run: cfg.steps.saturating_sub(start), resumed_from: resumed.map(|s| s.step), model_dir, last: records.last().cloned() })
+    let written = if main {
+        write_model(&model_dir, &trainee.vars, &trainee.config_json).and_then(|_| plot_curves(&records, &cfg.out.join("curves.png")))
+    } else {
+        Ok(())
+    };
+    agree(world, written, "writing the model on rank 0")?;
+    Ok(FinetuneSummary { steps_run: cfg.steps.saturating_sub(start), resumed_from: (start > 0).then_some(start), model_dir, last: records.last().cloned() })
 }
 
 fn as_objective_clip(c: &ClipTensors) -> Clip<'_> {
@@ -500,4 +645,16 @@ pub fn prepare(cfg: &FinetuneConfig) -> Result<(Vec<Scene>, Box<dyn IntervalOrac
         .collect::<Result<Vec<_>>>()?;
     eprintln!("overlap scores of {} scene(s) ready in {:.1}s ({})", scenes.len(), t.elapsed().as_secs_f64(), cache.display());
     Ok((scenes, Box::new(OverlapOracle(matrices))))
+}
+
+/// [`prepare`] on one rank of a data-parallel world: rank 0 first (it validates the dataset and computes the
+/// overlap scores into `OUT/overlap/`), then the others (reading that cache); an error on any rank stops all.
+pub fn prepare_distributed(cfg: &FinetuneConfig, world: &dyn Collective) -> Result<(Vec<Scene>, Box<dyn IntervalOracle>)> {
+    let first = if world.is_main() { prepare(cfg).map(Some) } else { Ok(None) };
+    let first = agree(world, first, "loading the dataset on rank 0")?;
+    let prepared = match first {
+        Some(p) => Ok(p),
+        None => prepare(cfg),
+    };
+    agree(world, prepared, "loading the dataset")
 }

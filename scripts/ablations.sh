@@ -5,14 +5,17 @@
 #
 # 1. Synthetic data with exact cameras and depth (`nodrift3r synthesize`): 6 training walks/orbits/drifts of 96
 #    frames and 3 long evaluation trajectories of 160 frames, 112x84, textured with the bundled photos.
-# 2. The bundled tiny any-view model (random weights) fine-tuned with the same steps and seed in five variants: the
-#    full objective, without the ray loss, without the RGB loss, without replay, and without the curriculum.
-# 3. `nodrift3r eval` of the base model and the five variants at 6, 12, 24 and 48 views: OUT/eval/{table.md,
+# 2. The bundled tiny any-view model (random weights) fine-tuned with the same steps and seed in variants: the
+#    full objective, without the ray loss, without the RGB loss and without replay (NO_CURRICULUM=1 adds a run
+#    without the curriculum).
+#    LPIPS is off at this scale (its VGG costs more than the tiny model's whole step on a CPU); the overlap scores
+#    are computed once and copied into every run's cache.
+# 3. `nodrift3r eval` of the base model and the variants at 6, 12, 24 and 48 views: OUT/eval/{table.md,
 #    metrics.json, drift.png}.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-out/ablations}
-steps=${STEPS:-300}
+steps=${STEPS:-150}
 bin=target/release/nodrift3r
 cargo build --release --quiet
 mkdir -p "$out"
@@ -33,19 +36,25 @@ done
 
 base=fixtures/da3/swiglu
 common=(--model "$base" --data "$out/train" --steps "$steps" --views 2-6 --targets 2 --res 112 --renderer cpu
-        --lr 1e-3 --backbone-lr-scale 0.5 --warmup 10 --save-every "$steps" --val-every 100 --seed 7)
+        --lpips-weight 0 --lr 1e-3 --backbone-lr-scale 0.5 --warmup 10 --save-every "$steps" --val-every 50 --seed 7)
 run() {  # name, extra options...
   local name=$1; shift
-  [[ -f "$out/runs/$name/model/config.json" ]] || $bin finetune "${common[@]}" -o "$out/runs/$name" "$@" >/dev/null
+  if [[ -d "$out/runs/full/overlap" && ! -d "$out/runs/$name/overlap" ]]; then
+    mkdir -p "$out/runs/$name" && cp -r "$out/runs/full/overlap" "$out/runs/$name/overlap"
+  fi
+  [[ -f "$out/runs/$name/model/config.json" ]] || $bin finetune "${common[@]}" -o "$out/runs/$name" "$@" >/dev/null 2>"$out/runs/$name.log"
 }
 run full
 run no-ray --ray-weight 0
 run no-rgb --mse-weight 0 --lpips-weight 0
 run no-replay --no-replay
-run no-curriculum --no-curriculum
+models=(--model "$out/runs/base-rgc" --model "$out/runs/full/model" --model "$out/runs/no-ray/model"
+        --model "$out/runs/no-rgb/model" --model "$out/runs/no-replay/model")
+if [[ -n "${NO_CURRICULUM:-}" ]]; then
+  run no-curriculum --no-curriculum
+  models+=(--model "$out/runs/no-curriculum/model")
+fi
 
 $bin rgc-init --model "$base" -o "$out/runs/base-rgc" --seed 7 >/dev/null
-$bin eval --model "$out/runs/base-rgc" --model "$out/runs/full/model" --model "$out/runs/no-ray/model" \
-  --model "$out/runs/no-rgb/model" --model "$out/runs/no-replay/model" --model "$out/runs/no-curriculum/model" \
-  --data "$out/test" --views 6,12,24,48 --targets 4 --res 112 --renderer cpu -o "$out/eval"
+$bin eval "${models[@]}" --data "$out/test" --views 6,12,24,48 --targets 4 --res 112 --renderer cpu -o "$out/eval"
 echo "wrote $out/eval/table.md and $out/eval/drift.png"

@@ -8,73 +8,30 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use nodrift3r::data::synthetic::{generate, CameraPath, SyntheticSpec};
 use nodrift3r::train::distributed::{Collective, LocalRank, LocalWorld, SingleProcess};
 use nodrift3r::train::finetune::{
-    prepare, prepare_distributed, rank_draws, run, run_distributed, shard_sub, FinetuneConfig, FinetuneSummary, Freeze, RendererChoice, ViewCount,
+    prepare, prepare_distributed, rank_draws, run, run_distributed, shard_sub, FinetuneConfig, FinetuneSummary,
 };
-use nodrift3r::train::losses::LossWeights;
-use nodrift3r::train::lpips::Net;
 use nodrift3r::train::optimizer::Gradients;
 use nodrift3r::train::report::StepRecord;
-use nodrift3r::train::viewpoints::ViewpointSchedule;
 
 fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("nodrift3r-dist-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::train::temp("dist", name)
 }
 
-/// A 56x42 room scene of `frames` frames on a forward walk (as tests/finetune.rs).
 fn scene(dir: &Path, frames: usize) -> PathBuf {
-    let spec = SyntheticSpec {
-        frames,
-        width: 56,
-        height: 42,
-        path: CameraPath::Forward,
-        fov_deg: 70.0,
-        texture: common::fixture_dir("examples/view_0.jpg"),
-        resolution: 60,
-        seed: 3,
-    };
-    let out = dir.join("scene");
-    generate(&spec, &out).unwrap();
-    out
+    common::train::walk(dir, frames)
 }
 
-/// tests/finetune.rs's small run: the tiny DA3 fixture (made an RGC model under OUT/init), 2 context views and a
-/// target, no LPIPS, the CPU rasterizer.
+/// tests/finetune.rs's small run with this file's settings (accumulation, checkpoints every 2 steps).
 fn config(out: &Path, data: &Path, steps: usize, accumulate: usize) -> FinetuneConfig {
     FinetuneConfig {
-        model: common::fixture_dir("da3/swiglu").to_str().unwrap().to_string(),
-        data: vec![data.to_path_buf()],
-        out: out.to_path_buf(),
-        steps,
-        views: ViewCount { min: 2, max: 2 },
-        targets: 1,
-        res: 56,
-        resize: "upper_bound_resize".parse().unwrap(),
-        lr: 2e-3,
-        backbone_lr_scale: 0.5,
         weight_decay: 0.01,
         warmup: 1,
-        final_lr_factor: 0.1,
-        clip_grad: Some(1.0),
         accumulate,
-        freeze: Freeze::None,
-        weights: LossWeights { lpips: 0.0, ..Default::default() },
-        lpips_net: Net::Vgg,
-        schedule: ViewpointSchedule { curriculum: false, g_max: 3, ..Default::default() },
-        overlap_model: None,
         save_every: 2,
-        keep_checkpoints: 2,
-        val_every: 0,
-        renderer: RendererChoice::Cpu,
-        sh_degree: 0,
         seed: 11,
-        resume: false,
-        device: Device::Cpu,
+        ..common::train::small_config(out, data, steps)
     }
 }
 

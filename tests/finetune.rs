@@ -9,71 +9,22 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use candle_core::Device;
-use nodrift3r::data::synthetic::{generate, CameraPath, SyntheticSpec};
-use nodrift3r::train::finetune::{prepare, run, FinetuneConfig, Freeze, RendererChoice, ViewCount};
+use nodrift3r::train::finetune::{prepare, run, FinetuneConfig, Freeze};
 use nodrift3r::train::losses::LossWeights;
-use nodrift3r::train::lpips::Net;
 use nodrift3r::train::report::StepRecord;
-use nodrift3r::train::viewpoints::ViewpointSchedule;
 
 const BIN: &str = env!("CARGO_BIN_EXE_nodrift3r");
 
 fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("nodrift3r-ft-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::train::temp("ft", name)
 }
 
-/// A 56x42 room scene of `frames` frames on a forward walk.
 fn scene(dir: &Path, frames: usize) -> PathBuf {
-    let spec = SyntheticSpec {
-        frames,
-        width: 56,
-        height: 42,
-        path: CameraPath::Forward,
-        fov_deg: 70.0,
-        texture: common::fixture_dir("examples/view_0.jpg"),
-        resolution: 60,
-        seed: 3,
-    };
-    let out = dir.join("scene");
-    generate(&spec, &out).unwrap();
-    out
+    common::train::walk(dir, frames)
 }
 
-/// A small run: 2 context views, no LPIPS (its VGG dominates a tiny model's step), CPU rasterizer.
 fn config(out: &Path, data: &Path, steps: usize) -> FinetuneConfig {
-    FinetuneConfig {
-        model: common::fixture_dir("da3/swiglu").to_str().unwrap().to_string(),
-        data: vec![data.to_path_buf()],
-        out: out.to_path_buf(),
-        steps,
-        views: ViewCount { min: 2, max: 2 },
-        targets: 1,
-        res: 56,
-        resize: "upper_bound_resize".parse().unwrap(),
-        lr: 2e-3,
-        backbone_lr_scale: 0.5,
-        weight_decay: 0.0,
-        warmup: 2,
-        final_lr_factor: 0.1,
-        clip_grad: Some(1.0),
-        accumulate: 1,
-        freeze: Freeze::None,
-        weights: LossWeights { lpips: 0.0, ..Default::default() },
-        lpips_net: Net::Vgg,
-        schedule: ViewpointSchedule { curriculum: false, g_max: 3, ..Default::default() },
-        overlap_model: None,
-        save_every: 1000,
-        keep_checkpoints: 2,
-        val_every: 0,
-        renderer: RendererChoice::Cpu,
-        sh_degree: 0,
-        seed: 5,
-        resume: false,
-        device: Device::Cpu,
-    }
+    common::train::small_config(out, data, steps)
 }
 
 fn read_log(out: &Path) -> Vec<StepRecord> {

@@ -7,61 +7,27 @@ mod common;
 use std::path::PathBuf;
 
 use candle_core::Device;
-use nodrift3r::data::synthetic::{generate, CameraPath, SyntheticSpec};
-use nodrift3r::train::finetune::{prepare, run, FinetuneConfig, Freeze, RendererChoice, ViewCount};
-use nodrift3r::train::losses::LossWeights;
-use nodrift3r::train::lpips::Net;
+use nodrift3r::data::synthetic::CameraPath;
+use nodrift3r::train::finetune::{prepare, run, FinetuneConfig};
 use nodrift3r::train::overlap::{load_overlap_model, overlap_scores};
 use nodrift3r::train::report::StepRecord;
 use nodrift3r::train::viewpoints::ViewpointSchedule;
 
 #[test]
 fn logged_intervals_follow_the_cached_overlap_curriculum_then_replay() {
-    let dir = std::env::temp_dir().join(format!("nodrift3r-ft-schedule-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let data = dir.join("walk");
-    let spec = SyntheticSpec {
-        frames: 40,
-        width: 56,
-        height: 42,
-        path: CameraPath::Forward,
-        fov_deg: 70.0,
-        texture: common::fixture_dir("examples/view_0.jpg"),
-        resolution: 60,
-        seed: 1,
-    };
-    generate(&spec, &data).unwrap();
+    let dir = common::train::temp("ft", "schedule");
+    let data = common::train::synthetic_scene(&dir, 40, CameraPath::Forward, 1);
     let out = dir.join("out");
     let steps = 24;
     let cfg = FinetuneConfig {
-        model: common::fixture_dir("da3/swiglu").to_str().unwrap().to_string(),
-        data: vec![data.clone()],
-        out: out.clone(),
-        steps,
-        views: ViewCount { min: 2, max: 2 },
         targets: 0,
-        res: 56,
-        resize: "upper_bound_resize".parse().unwrap(),
         lr: 1e-3,
         backbone_lr_scale: 0.1,
-        weight_decay: 0.0,
         warmup: 1,
-        final_lr_factor: 0.1,
-        clip_grad: Some(1.0),
-        accumulate: 1,
-        freeze: Freeze::None,
-        weights: LossWeights { lpips: 0.0, ..Default::default() },
-        lpips_net: Net::Vgg,
         schedule: ViewpointSchedule { g_max: 15, ..Default::default() },
-        overlap_model: None,
-        save_every: 1000,
         keep_checkpoints: 1,
-        val_every: 0,
-        renderer: RendererChoice::Cpu,
-        sh_degree: 0,
         seed: 2,
-        resume: false,
-        device: Device::Cpu,
+        ..common::train::small_config(&out, &data, steps)
     };
     let (scenes, oracle) = prepare(&cfg).expect("DINOv2-S weights: run scripts/fetch_dinov2_weights.sh");
     let cached: Vec<PathBuf> = std::fs::read_dir(out.join("overlap")).unwrap().flatten().map(|e| e.path()).collect();

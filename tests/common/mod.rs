@@ -1,6 +1,8 @@
 //! Shared helpers of the parity tests: reference traces recorded by scripts/make_da3_fixtures.py.
 #![allow(dead_code)]
 
+pub mod train;
+
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;

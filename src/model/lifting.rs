@@ -92,7 +92,8 @@ pub fn pixel_footprint(ray: &Tensor) -> Result<Tensor> {
     let (_, h, w, _) = ray.dims4()?;
     ensure!(h >= 2 && w >= 2, "pixel footprint needs a ray map of at least 2×2");
     let dir = ray.narrow(D::Minus1, 0, 3)?;
-    let norm = |t: Tensor| -> Result<Tensor> { Ok(t.sqr()?.sum(D::Minus1)?.sqrt()?) };
+    // +1e-16 keeps the gradient finite where neighbouring directions coincide (a collapsed ray field)
+    let norm = |t: Tensor| -> Result<Tensor> { Ok((t.sqr()?.sum(D::Minus1)? + 1e-16)?.sqrt()?) };
     let across = norm((dir.narrow(2, w - 1, 1)? - dir.narrow(2, 0, 1)?)?)?.mean_keepdim(1)?.flatten_all()?; // [V]
     let down = norm((dir.narrow(1, h - 1, 1)? - dir.narrow(1, 0, 1)?)?)?.mean_keepdim(2)?.flatten_all()?;
     Ok(((across / (w - 1) as f64)? + (down / (h - 1) as f64)?)?.affine(0.5, 0.0)?)

@@ -490,7 +490,11 @@ pub fn run_distributed(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn Inte
             warned_missing = true;
         }
         let factor = schedule.factor(step);
-        let stats = opt.step(&grads, factor, 1.0 / clips, cfg.clip_grad).with_context(|| format!("step {step}: the optimizer step failed"))?;
+        let stats = opt.step(&grads, factor, 1.0 / clips, cfg.clip_grad).map_err(|e| {
+            let scene = first.as_ref().map(|(d, _, _)| scenes[d.scene].name.as_str()).unwrap_or("?");
+            let kept = last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into());
+            anyhow::anyhow!("step {step} on scene `{scene}`: {e:#}; stopped. Last good checkpoint: {kept}")
+        })?;
         let n = clips;
         let (draw, clip, rendered) = first.expect("at least one micro-step");
         let record = StepRecord {

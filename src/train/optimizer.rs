@@ -117,7 +117,15 @@ impl AdamW {
             }
         }
         let grad_norm = sq.sqrt() * grad_scale;
-        ensure!(grad_norm.is_finite(), "the gradient norm is {grad_norm}");
+        if !grad_norm.is_finite() {
+            let bad: Vec<&str> = self
+                .slots
+                .iter()
+                .filter(|s| grads.get(&s.name).is_some_and(|g| !g.to_dtype(DType::F64).and_then(|g| g.sum_all()).and_then(|v| v.to_scalar::<f64>()).is_ok_and(|v| v.is_finite())))
+                .map(|s| s.name.as_str())
+                .collect();
+            anyhow::bail!("the gradient is not finite (norm {grad_norm}) in {} tensor(s): {}", bad.len(), bad.iter().take(6).cloned().collect::<Vec<_>>().join(", "));
+        }
         let clip_scale = match max_norm {
             Some(c) if grad_norm > c => c / (grad_norm + 1e-6),
             _ => 1.0,

@@ -40,6 +40,7 @@ fn eval_writes_metrics_table_plot_and_renders_for_every_model_and_view_count() {
     let out = dir.join("out");
     let o = Command::new(BIN)
         .args(["eval", "--model", common::fixture_dir("da3/anyview").to_str().unwrap(), "--model", rgc.to_str().unwrap()])
+        .args(["--model", common::fixture_dir("da3/swiglu").to_str().unwrap()])
         .args(["--data", dir.join("data").to_str().unwrap(), "--views", "3,6", "--targets", "2", "--res", "56", "--renderer", "cpu", "-o"])
         .arg(&out)
         .output()
@@ -49,8 +50,11 @@ fn eval_writes_metrics_table_plot_and_renders_for_every_model_and_view_count() {
 
     let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     let models = doc["models"].as_array().unwrap();
-    assert_eq!(models.len(), 2);
-    for m in models {
+    assert_eq!(models.len(), 3);
+    // a DA3 model without a Gaussian head: pose and depth only
+    let plain = &models[2]["views"]["6"]["mean"];
+    assert!(plain["psnr"].is_null() && plain["pose"]["first_view"]["auc@10"].is_number() && plain["depth"]["abs_rel"].is_number());
+    for m in &models[..2] {
         for v in ["3", "6"] {
             let mean = &m["views"][v]["mean"];
             let psnr = mean["psnr"].as_f64().expect("both models render targets");
@@ -75,7 +79,7 @@ fn eval_writes_metrics_table_plot_and_renders_for_every_model_and_view_count() {
     }
     assert_eq!(doc["protocol"]["target_cameras"], "aligned");
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
-    assert_eq!(table.lines().filter(|l| l.starts_with("| anyview") || l.starts_with("| rgc")).count(), 4, "{table}");
+    assert_eq!(table.lines().filter(|l| ["| anyview", "| rgc", "| swiglu"].iter().any(|m| l.starts_with(m))).count(), 6, "{table}");
     let plot = image::open(out.join("drift.png")).unwrap();
     assert_eq!((plot.width(), plot.height()), (1200, 720));
     let render = image::open(out.join("renders/rgc/6-views/orbit").read_dir().unwrap().next().unwrap().unwrap().path()).unwrap();

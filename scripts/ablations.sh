@@ -42,19 +42,29 @@ run() {  # name, extra options...
   if [[ -d "$out/runs/full/overlap" && ! -d "$out/runs/$name/overlap" ]]; then
     mkdir -p "$out/runs/$name" && cp -r "$out/runs/full/overlap" "$out/runs/$name/overlap"
   fi
-  [[ -f "$out/runs/$name/model/config.json" ]] || $bin finetune "${common[@]}" -o "$out/runs/$name" "$@" >/dev/null 2>"$out/runs/$name.log"
+  [[ -f "$out/runs/$name/model/config.json" ]] && return 0
+  grep -q "^$name:" "$out/failed.txt" 2>/dev/null && return 0
+  # a variant that diverges is reported (OUT/failed.txt) and left out of the evaluation, not retried
+  if ! $bin finetune "${common[@]}" -o "$out/runs/$name" "$@" >/dev/null 2>"$out/runs/$name.log"; then
+    echo "$name: $(tail -n 1 "$out/runs/$name.log")" >> "$out/failed.txt"
+  fi
 }
 run full
 run no-ray --ray-weight 0
-run no-rgb --mse-weight 0 --lpips-weight 0
+run no-rgb --mse-weight 0
 run no-replay --no-replay
-models=(--model "$out/runs/base-rgc" --model "$out/runs/full/model" --model "$out/runs/no-ray/model"
-        --model "$out/runs/no-rgb/model" --model "$out/runs/no-replay/model")
+variants=(full no-ray no-rgb no-replay)
 if [[ -n "${NO_CURRICULUM:-}" ]]; then
   run no-curriculum --no-curriculum
-  models+=(--model "$out/runs/no-curriculum/model")
+  variants+=(no-curriculum)
 fi
+models=(--model "$out/runs/base-rgc")
+for v in "${variants[@]}"; do
+  [[ -f "$out/runs/$v/model/config.json" ]] && models+=(--model "$out/runs/$v/model")
+done
 
 $bin rgc-init --model "$base" -o "$out/runs/base-rgc" --seed 7 >/dev/null
 $bin eval "${models[@]}" --data "$out/test" --views 6,12,24,48 --targets 4 --res 112 --renderer cpu -o "$out/eval"
 echo "wrote $out/eval/table.md and $out/eval/drift.png"
+[[ -f "$out/failed.txt" ]] && { echo "variants that did not finish:"; cat "$out/failed.txt"; }
+exit 0

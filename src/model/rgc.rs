@@ -18,6 +18,9 @@ use crate::config::RgcConfig;
 /// ImageNet statistics of the network input (to recover [0, 1] colours for the DC base).
 const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f64; 3] = [0.229, 0.224, 0.225];
+/// Bound of the log-scale channel (e^20 ≈ 5e8 pixel footprints: far beyond any useful Gaussian).
+const MAX_LOG_SCALE: f64 = 20.0;
+
 /// The SH degree-0 constant: colour = SH·C0 + 0.5.
 const SH_C0: f64 = 0.282_094_791_773_878_14;
 
@@ -56,7 +59,9 @@ pub fn rgc_gaussians(cfg: &RgcConfig, gs: &GsDptOutput, ray: &Tensor, depth: &Te
     let means = lift(&dense, depth)?.reshape((1, n, 3))?;
 
     let footprint = pixel_footprint(&dense)?.reshape((v, 1, 1, 1))?;
-    let scales = take(0, 3)?.exp()?.broadcast_mul(&depth.unsqueeze(D::Minus1)?)?.broadcast_mul(&footprint)?;
+    // The exponent is bounded so a runaway head cannot overflow exp: an infinite scale would be culled by the
+    // rasterizer (zero gradient) and 0·exp'(∞) is NaN, poisoning every weight through the backward.
+    let scales = take(0, 3)?.clamp(-MAX_LOG_SCALE, MAX_LOG_SCALE)?.exp()?.broadcast_mul(&depth.unsqueeze(D::Minus1)?)?.broadcast_mul(&footprint)?;
 
     let identity = Tensor::new(&[1f64, 0.0, 0.0, 0.0], dev)?.to_dtype(dt)?;
     let q = take(3, 4)?.broadcast_add(&identity)?;

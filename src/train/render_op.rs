@@ -308,6 +308,21 @@ impl CustomOp2 for RenderOp {
                 }
             }
         }
+        // The rasterizer must not turn finite image gradients into non-finite parameter gradients: say where it did.
+        if g_out.iter().all(|v| v.is_finite()) {
+            let width = packed.len() / gaussians.dim(0)?;
+            if let Some(i) = g_packed.iter().position(|v| !v.is_finite()) {
+                let n = i / width;
+                let bad = g_packed.chunks(width).filter(|c| c.iter().any(|v| !v.is_finite())).count();
+                candle_core::bail!(
+                    "render op: non-finite gradient for {bad} Gaussian(s); the first, #{n}, is {:?}",
+                    &packed[n * width..(n * width + 11).min((n + 1) * width)]
+                );
+            }
+            if g_cam.iter().any(|v| !v.is_finite()) {
+                candle_core::bail!("render op: non-finite camera gradient {g_cam:?}");
+            }
+        }
         let dt = gaussians.dtype();
         let dev = gaussians.device();
         let gg = Tensor::from_vec(g_packed, gaussians.dims(), dev)?.to_dtype(dt)?;

@@ -431,13 +431,14 @@ struct BenchArgs {
     write_model: Option<PathBuf>,
 }
 
+/// A `--views` comma list of counts.
+fn parse_view_counts(list: &str) -> Result<Vec<usize>> {
+    list.split(',').map(|v| v.trim().parse::<usize>().with_context(|| format!("--views: `{v}` is not a number"))).collect()
+}
+
 fn bench(args: BenchArgs) -> Result<()> {
     set_threads(args.threads)?;
-    let views = args
-        .views
-        .split(',')
-        .map(|v| v.trim().parse::<usize>().with_context(|| format!("--views: `{v}` is not a number")))
-        .collect::<Result<Vec<_>>>()?;
+    let views = parse_view_counts(&args.views)?;
     anyhow::ensure!(views.iter().all(|&v| v > 0), "--views must be positive");
     if let Some(dir) = &args.write_model {
         let n = nodrift3r::bench::write_random_model(&args.preset, dir, 0)?;
@@ -583,11 +584,7 @@ struct EvalArgs {
 fn eval(a: EvalArgs) -> Result<()> {
     use nodrift3r::eval::benchmark::{run, EvalConfig};
     set_threads(a.threads)?;
-    let views = a
-        .views
-        .split(',')
-        .map(|v| v.trim().parse::<usize>().with_context(|| format!("--views: `{v}` is not a number")))
-        .collect::<Result<Vec<_>>>()?;
+    let views = parse_view_counts(&a.views)?;
     anyhow::ensure!(views.iter().all(|&v| v >= 2), "--views: every count must be at least 2");
     anyhow::ensure!(a.res >= 14, "--res must be at least 14");
     if a.output.exists() && !a.output.is_dir() {

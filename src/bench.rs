@@ -63,11 +63,48 @@ pub fn run(preset_name: &str, views: &[usize], resolution: usize, repeats: usize
             }
         }
         let (total, stages) = best.expect("at least one run");
+        if crate::model::blas::precision() == crate::model::blas::Precision::Bf16 {
+            eprintln!("{}", bf16_accuracy(&model, &images)?);
+        }
         let row = BenchRow { views: s, resolution: side, stages, total, peak_rss_bytes: peak_rss_bytes() };
         eprintln!("{}", format_row(preset_name, &row));
         rows.push(row);
     }
     Ok(rows)
+}
+
+/// Runs `images` once more with f32 products and compares with the bf16 run: depth relative error (median and
+/// 99th percentile over pixels), ray-direction angle, camera rotation angle and translation difference.
+fn bf16_accuracy(model: &Da3Model, images: &Tensor) -> Result<String> {
+    use crate::model::blas::{set_precision, Precision};
+    let low = model.forward(images, None, &NetOptions::default(), None)?;
+    set_precision(Precision::F32)?;
+    let full = model.forward(images, None, &NetOptions::default(), None);
+    set_precision(Precision::Bf16)?;
+    let full = full?;
+    let rel = ((&low.depth - &full.depth)?.abs()? / full.depth.abs()?.clamp(1e-6, f64::MAX)?)?;
+    let mut rel: Vec<f32> = rel.flatten_all()?.to_vec1()?;
+    rel.sort_by(f32::total_cmp);
+    let at = |q: f64| rel[((rel.len() - 1) as f64 * q).round() as usize];
+    let mut parts = vec![format!("bf16 vs f32: depth rel. error median {:.2e}, p99 {:.2e}", at(0.5), at(0.99))];
+    if let (Some(a), Some(b)) = (&low.ray, &full.ray) {
+        let dir = |r: &Tensor| -> Result<Tensor> { let d = r.narrow(3, 3, 3)?; Ok(d.broadcast_div(&d.sqr()?.sum_keepdim(3)?.sqrt()?)?) };
+        let cos: Vec<f32> = (dir(a)? * dir(b)?)?.sum(3)?.flatten_all()?.to_vec1()?;
+        let worst = cos.iter().map(|c| c.clamp(-1.0, 1.0).acos().to_degrees()).fold(0f32, f32::max);
+        parts.push(format!("ray direction max {worst:.3} deg"));
+    }
+    if let (Some(a), Some(b)) = (&low.pose_enc, &full.pose_enc) {
+        let (a, b): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (a.to_vec2()?, b.to_vec2()?);
+        let (mut rot, mut trans) = (0f64, 0f64);
+        for (pa, pb) in a.iter().zip(&b) {
+            let dot: f64 = (3..7).map(|i| (pa[i] * pb[i]) as f64).sum::<f64>().abs();
+            let norms = (3..7).map(|i| (pa[i] * pa[i]) as f64).sum::<f64>().sqrt() * (3..7).map(|i| (pb[i] * pb[i]) as f64).sum::<f64>().sqrt();
+            rot = rot.max(2.0 * (dot / norms).clamp(-1.0, 1.0).acos().to_degrees());
+            trans = trans.max((0..3).map(|i| ((pa[i] - pb[i]) as f64).powi(2)).sum::<f64>().sqrt());
+        }
+        parts.push(format!("camera rotation max {rot:.3} deg, translation max {trans:.2e}"));
+    }
+    Ok(parts.join(", "))
 }
 
 pub fn format_row(preset_name: &str, r: &BenchRow) -> String {

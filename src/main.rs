@@ -420,6 +420,10 @@ struct BenchArgs {
     repeats: usize,
     #[arg(long)]
     threads: Option<usize>,
+    /// Precision of the network's matrix products: f32, or bf16 (bf16 operands, f32 accumulation; needs an MKL
+    /// build and a CPU with AMX-BF16 or AVX512-BF16).
+    #[arg(long, default_value = "f32")]
+    dtype: String,
     /// Time one RGC training step (forward, render, losses, backward) instead of inference.
     #[arg(long)]
     train: bool,
@@ -438,6 +442,7 @@ fn parse_view_counts(list: &str) -> Result<Vec<usize>> {
 
 fn bench(args: BenchArgs) -> Result<()> {
     set_threads(args.threads)?;
+    set_precision(&args.dtype)?;
     let views = parse_view_counts(&args.views)?;
     anyhow::ensure!(views.iter().all(|&v| v > 0), "--views must be positive");
     if let Some(dir) = &args.write_model {
@@ -490,6 +495,10 @@ struct ReconstructArgs {
     /// CPU threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Precision of the network's matrix products: f32, or bf16 (bf16 operands, f32 accumulation; needs an MKL
+    /// build and a CPU with AMX-BF16 or AVX512-BF16).
+    #[arg(long, default_value = "f32")]
+    dtype: String,
     /// cpu, or cuda[:N] when built with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -505,11 +514,21 @@ fn set_threads(threads: Option<usize>) -> Result<()> {
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("cannot size the thread pool")?;
     }
+    nodrift3r::model::blas::init_threads(rayon::current_num_threads());
     Ok(())
+}
+
+fn set_precision(dtype: &str) -> Result<()> {
+    let p: nodrift3r::model::blas::Precision = dtype.parse().context("--dtype")?;
+    if p == nodrift3r::model::blas::Precision::Bf16 {
+        eprintln!("matrix products in bf16 (f32 accumulation); everything else in f32");
+    }
+    nodrift3r::model::blas::set_precision(p)
 }
 
 fn reconstruct(args: ReconstructArgs) -> Result<()> {
     set_threads(args.threads)?;
+    set_precision(&args.dtype)?;
     let formats = export::parse_formats(&args.export)?;
     let options = ReconstructOptions {
         process_res: args.process_res,

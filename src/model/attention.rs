@@ -12,6 +12,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
+use super::blas::{gemm_bf16_into, gemm_into, to_bf16, Threads};
 use super::ops::softmax_last;
 
 /// Upper bound on the elements of one score block (generic path, all pairs at once).
@@ -25,7 +26,8 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Resul
         && !(q.track_op() || k.track_op() || v.track_op());
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     if fast {
-        q.apply_op3_no_bwd(&k, &v, &CpuAttention)
+        let bf16 = crate::model::ops::bf16_product(&[&q, &k, &v]);
+        q.apply_op3_no_bwd(&k, &v, &CpuAttention { bf16 })
     } else if q.track_op() || k.track_op() || v.track_op() {
         q.apply_op3(&k, &v, RecomputedAttention)
     } else {
@@ -59,7 +61,7 @@ impl CustomOp3 for RecomputedAttention {
 
     fn cpu_fwd(&self, q: &CpuStorage, lq: &Layout, k: &CpuStorage, lk: &Layout, v: &CpuStorage, lv: &Layout) -> Result<(CpuStorage, Shape)> {
         if matches!(q, CpuStorage::F32(_)) {
-            return CpuAttention.cpu_fwd(q, lq, k, lk, v, lv);
+            return CpuAttention { bf16: false }.cpu_fwd(q, lq, k, lk, v, lv);
         }
         let out = chunked_attention(&storage_tensor(q, lq)?, &storage_tensor(k, lk)?, &storage_tensor(v, lv)?)?;
         let (storage, layout) = out.storage_and_layout();
@@ -118,7 +120,10 @@ fn chunked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     }
 }
 
-struct CpuAttention;
+/// Pair-parallel attention on the CPU; `bf16`: both products with bf16 operands (f32 scores and softmax).
+struct CpuAttention {
+    bf16: bool,
+}
 
 impl CustomOp3 for CpuAttention {
     fn name(&self) -> &'static str {
@@ -145,56 +150,108 @@ impl CustomOp3 for CpuAttention {
         let nk = lk.shape().dims()[2];
         let scale = 1.0 / (d as f32).sqrt();
         let mut out = vec![0f32; b * h * n * d];
+        let (qb, kb, vb) = if self.bf16 { (to_bf16(&q), to_bf16(&k), to_bf16(&v)) } else { Default::default() };
+        let failed = std::sync::atomic::AtomicBool::new(false);
         out.par_chunks_mut(n * d).enumerate().for_each(|(pair, out_pair)| {
-            let qp = &q[pair * n * d..(pair + 1) * n * d];
-            let kp = &k[pair * nk * d..(pair + 1) * nk * d];
-            let vp = &v[pair * nk * d..(pair + 1) * nk * d];
+            let (qo, ko) = (pair * n * d, pair * nk * d);
             let mut scores = vec![0f32; CPU_QUERY_CHUNK.min(n) * nk];
+            let mut probs = vec![half::bf16::ZERO; if self.bf16 { scores.len() } else { 0 }];
             let mut start = 0;
             while start < n {
                 let len = CPU_QUERY_CHUNK.min(n - start);
                 let s = &mut scores[..len * nk];
-                // SAFETY: every pointer covers the matrix its strides describe: q rows [start, start+len)
-                // of [n, d], kᵀ as a strided view of [nk, d], scores [len, nk], out rows of [n, d].
-                unsafe {
-                    gemm::gemm(
-                        len, nk, d,
-                        s.as_mut_ptr(), 1, nk as isize, false,
-                        qp[start * d..].as_ptr(), 1, d as isize,
-                        kp.as_ptr(), d as isize, 1,
-                        0.0, scale, false, false, false,
-                        gemm::Parallelism::None,
-                    );
+                // SAFETY (all products): every pointer covers the matrix its strides describe: q rows
+                // [start, start+len) of [n, d], kᵀ as a strided view of [nk, d], scores [len, nk], v [nk, d],
+                // out rows of [n, d].
+                let product = unsafe {
+                    if self.bf16 {
+                        gemm_bf16_into(
+                            (len, nk, d), s.as_mut_ptr(), nk, false,
+                            qb[qo + start * d..].as_ptr(), (1, d), kb[ko..].as_ptr(), (d, 1), Threads::One,
+                        )
+                    } else {
+                        gemm_into(
+                            (len, nk, d), s.as_mut_ptr(), nk, (false, scale),
+                            q[qo + start * d..].as_ptr(), (1, d), k[ko..].as_ptr(), (d, 1), Threads::One,
+                        );
+                        Ok(())
+                    }
+                };
+                if product.is_err() {
+                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                    return;
                 }
+                let row_scale = if self.bf16 { scale } else { 1.0 };
                 for row in s.chunks_exact_mut(nk) {
-                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * row_scale;
                     let mut sum = 0f32;
                     for x in row.iter_mut() {
-                        *x = (*x - max).exp();
+                        *x = exp_nonpositive(*x * row_scale - max);
                         sum += *x;
                     }
                     let inv = 1.0 / sum;
                     row.iter_mut().for_each(|x| *x *= inv);
                 }
-                unsafe {
-                    gemm::gemm(
-                        len, d, nk,
-                        out_pair[start * d..].as_mut_ptr(), 1, d as isize, false,
-                        s.as_ptr(), 1, nk as isize,
-                        vp.as_ptr(), 1, d as isize,
-                        0.0, 1.0, false, false, false,
-                        gemm::Parallelism::None,
-                    );
+                let product = unsafe {
+                    if self.bf16 {
+                        let p = &mut probs[..len * nk];
+                        p.iter_mut().zip(s.iter()).for_each(|(p, &x)| *p = half::bf16::from_f32(x));
+                        gemm_bf16_into(
+                            (len, d, nk), out_pair[start * d..].as_mut_ptr(), d, false,
+                            p.as_ptr(), (1, nk), vb[ko..].as_ptr(), (1, d), Threads::One,
+                        )
+                    } else {
+                        gemm_into(
+                            (len, d, nk), out_pair[start * d..].as_mut_ptr(), d, (false, 1.0),
+                            s.as_ptr(), (1, nk), v[ko..].as_ptr(), (1, d), Threads::One,
+                        );
+                        Ok(())
+                    }
+                };
+                if product.is_err() {
+                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                    return;
                 }
                 start += len;
             }
         });
+        if failed.into_inner() {
+            candle_core::bail!("cpu attention: bf16 product failed");
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, h, n, d))))
     }
 }
 
+/// `e^x` for the softmax's `x <= 0`, within 2 ulp of `f32::exp` (Cephes' expf: exponent by a rounding trick,
+/// degree-6 polynomial on the remainder). Branch-free, so the row loop vectorises; libm's scalar `expf` was 5 %
+/// of a DA3-LARGE forward. Values below -87 give ~1e-38 instead of 0, below anything a softmax row can see.
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding and subtracting it rounds to the nearest integer
+    let x = x.max(-87.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r
+        + 5.000_000_1e-1;
+    let y = p * r * r + r + 1.0;
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn fast_exp_is_within_two_ulp() {
+        let mut worst = 0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 * i as f32 / 200_000.0;
+            let (fast, exact) = (super::exp_nonpositive(x) as f64, (x as f64).exp());
+            worst = worst.max((fast - exact).abs() / exact);
+        }
+        assert!(worst < 2.5e-7, "worst relative error {worst}");
+        assert_eq!(super::exp_nonpositive(0.0), 1.0);
+    }
+
     use super::*;
     use candle_core::Device;
 

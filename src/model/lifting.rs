@@ -62,8 +62,9 @@ pub fn rays_from_cameras(w2c: &Tensor, k: &Tensor, h: usize, w: usize, height: u
     ensure!(k.dims() == [v, 3, 3], "intrinsics {:?} do not match {v} cameras", k.dims());
     let dt = w2c.dtype();
     let dev = w2c.device();
-    let rot = w2c.narrow(1, 0, 3)?.narrow(2, 0, 3)?; // [V, 3, 3] world -> camera
-    let t = w2c.narrow(1, 0, 3)?.narrow(2, 3, 1)?; // [V, 3, 1]
+    // contiguous copies: MKL's products take no row stride other than the row length
+    let rot = w2c.narrow(1, 0, 3)?.narrow(2, 0, 3)?.contiguous()?; // [V, 3, 3] world -> camera
+    let t = w2c.narrow(1, 0, 3)?.narrow(2, 3, 1)?.contiguous()?; // [V, 3, 1]
     // pixel centres of the h×w grid in image pixels, as rows [u, v, 1]
     let mut pix = Vec::with_capacity(h * w * 3);
     for i in 0..h {

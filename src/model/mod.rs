@@ -3,6 +3,7 @@
 
 pub mod attention;
 pub mod backbone;
+pub mod blas;
 pub mod block;
 pub mod checkpoint;
 pub mod camera;

@@ -4,6 +4,9 @@ use candle_core::backend::BackendStorage as _;
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor, WithDType};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
+use std::sync::{Arc, OnceLock};
+
+use super::blas::{self, gemm_into, Precision, Threads};
 
 /// LayerNorm over the last dimension with an explicit epsilon (DA3 mixes 1e-6 and 1e-5).
 #[derive(Debug, Clone)]
@@ -43,6 +46,8 @@ impl Module for LayerNorm {
 pub struct Linear {
     weight: Tensor,
     bias: Tensor,
+    /// the weight in bf16, made on first use under `--dtype bf16`
+    weight_bf16: Arc<OnceLock<Vec<half::bf16>>>,
 }
 
 impl Module for Linear {
@@ -50,7 +55,18 @@ impl Module for Linear {
         let dims = x.dims().to_vec();
         let (lead, inner) = dims.split_at(dims.len() - 1);
         let rows: usize = lead.iter().product();
-        let y = x.reshape((rows, inner[0]))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        let x2 = x.reshape((rows, inner[0]))?;
+        let y = if bf16_product(&[&x2, &self.weight]) {
+            let weight = self.weight_bf16.get_or_init(|| blas::to_bf16(&host_vec::<f32>(&self.weight).unwrap_or_default()));
+            let (n, k) = self.weight.dims2()?;
+            if weight.len() != n * k {
+                bail!("linear: cannot read the {n}x{k} weight for bf16");
+            }
+            x2.contiguous()?.apply_op1_no_bwd(&Bf16Linear { weight: weight.as_slice(), n, k })?
+        } else {
+            x2.matmul(&self.weight.t()?)?
+        };
+        let y = y.broadcast_add(&self.bias)?;
         let mut out_dims = lead.to_vec();
         out_dims.push(self.weight.dim(0)?);
         y.reshape(out_dims)
@@ -58,7 +74,48 @@ impl Module for Linear {
 }
 
 pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
-    Ok(Linear { weight: vb.get((out_dim, in_dim), "weight")?, bias: vb.get(out_dim, "bias")? })
+    Ok(Linear { weight: vb.get((out_dim, in_dim), "weight")?, bias: vb.get(out_dim, "bias")?, weight_bf16: Default::default() })
+}
+
+/// Whether a product of these f32 CPU tensors runs in bf16: only under `--dtype bf16` and never for tracked
+/// tensors (training keeps f32 and its gradients).
+pub(crate) fn bf16_product(ts: &[&Tensor]) -> bool {
+    blas::precision() == Precision::Bf16
+        && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
+}
+
+/// `x[m, k] · weightᵀ` with a bf16 copy of the [n, k] weight (x rounded to bf16, f32 accumulation).
+struct Bf16Linear<'a> {
+    weight: &'a [half::bf16],
+    n: usize,
+    k: usize,
+}
+
+impl candle_core::CustomOp1 for Bf16Linear<'_> {
+    fn name(&self) -> &'static str {
+        "bf16-linear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_slice::<f32>(s, l, "bf16 linear")?;
+        let (m, k) = l.shape().dims2()?;
+        if k != self.k {
+            bail!("bf16 linear: input has {k} features, the weight {}", self.k);
+        }
+        let xb = blas::to_bf16(x);
+        let mut y = vec![0f32; m * self.n];
+        // SAFETY: x is [m, k] row-major, the weight [n, k] row-major read transposed, y is [m, n].
+        unsafe {
+            blas::gemm_bf16_into(
+                (m, self.n, k),
+                y.as_mut_ptr(), self.n, false,
+                xb.as_ptr(), (1, k),
+                self.weight.as_ptr(), (k, 1),
+                Threads::All,
+            )?;
+        }
+        Ok((CpuStorage::F32(y), Shape::from((m, self.n))))
+    }
 }
 
 /// Softmax over the last dimension (the fused kernel records no gradient, so tracked tensors take the
@@ -416,7 +473,8 @@ impl Conv2d {
             let y = self.forward_candle(x)?;
             return if relu { y.relu() } else { Ok(y) };
         }
-        let op = ConvOp { stride: self.stride, padding: self.padding, relu };
+        let bf16 = bf16_product(&[x, &self.weight]);
+        let op = ConvOp { stride: self.stride, padding: self.padding, relu, bf16 };
         let (x, w) = (x.contiguous()?, self.weight.contiguous()?);
         match &self.bias {
             Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
@@ -479,35 +537,18 @@ pub(crate) fn zero<T: WithDType>() -> T {
     T::from_f64(0.0)
 }
 
-pub(crate) fn one<T: WithDType>() -> T {
-    T::from_f64(1.0)
+/// The f32 view of a `T` slice, for the bf16 paths (only taken for f32: empty otherwise).
+fn f32_slice<T: WithDType>(v: &[T]) -> &[f32] {
+    if T::DTYPE == DType::F32 {
+        // SAFETY: T is f32
+        unsafe { std::slice::from_raw_parts(v.as_ptr() as *const f32, v.len()) }
+    } else {
+        &[]
+    }
 }
 
-/// `dst[m, n] = (accumulate ? dst : 0) + lhs[m, k] · rhs[k, n]` on all rayon threads; `dst` has unit column
-/// stride and row stride `dst_rs`, each operand is given by its (column stride, row stride).
-///
-/// # Safety
-/// Every element addressed through a pointer and its strides lies inside that pointer's buffer, and the
-/// rows of `dst` neither overlap each other nor the operands.
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_into<T: WithDType>(
-    (m, n, k): (usize, usize, usize),
-    dst: *mut T,
-    dst_rs: usize,
-    accumulate: bool,
-    lhs: *const T,
-    (lhs_cs, lhs_rs): (usize, usize),
-    rhs: *const T,
-    (rhs_cs, rhs_rs): (usize, usize),
-) {
-    gemm::gemm(
-        m, n, k,
-        dst, 1, dst_rs as isize, accumulate,
-        lhs, lhs_cs as isize, lhs_rs as isize,
-        rhs, rhs_cs as isize, rhs_rs as isize,
-        one::<T>(), one::<T>(), false, false, false,
-        gemm::Parallelism::Rayon(rayon::current_num_threads()),
-    )
+pub(crate) fn one<T: WithDType>() -> T {
+    T::from_f64(1.0)
 }
 
 /// The convolution as a candle custom op over (x, weight[, bias]), f32 / f64 on the CPU (see [`Conv2d`]).
@@ -516,6 +557,8 @@ struct ConvOp {
     padding: usize,
     /// fused ReLU epilogue
     relu: bool,
+    /// stride-1 products in bf16 (`--dtype bf16`, f32 inputs, nothing tracked)
+    bf16: bool,
 }
 
 /// The arguments (x, weight, bias) of a [`ConvOp`].
@@ -664,6 +707,17 @@ impl ConvOp {
             // slack after the last plane: the shifted views of the final row read up to k-1 values past it
             let mut padded = vec![zero::<T>(); c * hp * wp + k];
             let mut wide = vec![zero::<T>(); co * ho * wp];
+            // the weight as k*k contiguous [co, c] taps (BLAS takes no other layout)
+            let mut taps = vec![zero::<T>(); k * k * co * c];
+            for (o, row) in wt.chunks_exact(c * k * k).enumerate() {
+                for (ci, kernel) in row.chunks_exact(k * k).enumerate() {
+                    for (tap, &v) in kernel.iter().enumerate() {
+                        taps[(tap * co + o) * c + ci] = v;
+                    }
+                }
+            }
+            let bf16 = self.bf16 && T::DTYPE == DType::F32;
+            let taps_bf16 = bf16.then(|| blas::to_bf16(f32_slice(&taps)));
             for (img, yo) in x.chunks_exact(g.in_len()).zip(y.chunks_exact_mut(g.out_len())) {
                 for ci in 0..c {
                     for r in 0..h {
@@ -671,17 +725,28 @@ impl ConvOp {
                         padded[dst..dst + w].copy_from_slice(&img[(ci * h + r) * w..(ci * h + r + 1) * w]);
                     }
                 }
-                for ky in 0..k {
-                    for kx in 0..k {
-                        // SAFETY: lhs is the [co, c] slice of tap (ky, kx) of the contiguous [co, c, k, k]
-                        // weight; rhs is [c, ho*wp] inside `padded` (plus slack); dst is the [co, ho*wp] `wide`.
-                        unsafe {
-                            gemm_into(
+                let padded_bf16 = bf16.then(|| blas::to_bf16(f32_slice(&padded)));
+                for tap in 0..k * k {
+                    let (shift, accumulate) = ((tap / k) * wp + tap % k, tap > 0);
+                    // SAFETY: lhs is the [co, c] tap, rhs is [c, ho*wp] inside `padded` (plus slack) shifted by
+                    // the tap's offset, dst is the [co, ho*wp] `wide`.
+                    unsafe {
+                        match (&taps_bf16, &padded_bf16) {
+                            (Some(tb), Some(pb)) => blas::gemm_bf16_into(
                                 (co, ho * wp, c),
-                                wide.as_mut_ptr(), ho * wp, ky + kx > 0,
-                                wt.as_ptr().add(ky * k + kx), (k * k, c * k * k),
-                                padded.as_ptr().add(ky * wp + kx), (1, hp * wp),
-                            );
+                                wide.as_mut_ptr() as *mut f32, ho * wp, accumulate,
+                                tb.as_ptr().add(tap * co * c), (1, c),
+                                pb.as_ptr().add(shift), (1, hp * wp),
+                                Threads::All,
+                            )
+                            .expect("bf16 products are only selected where MKL takes them"),
+                            _ => gemm_into(
+                                (co, ho * wp, c),
+                                wide.as_mut_ptr(), ho * wp, (accumulate, one::<T>()),
+                                taps.as_ptr().add(tap * co * c), (1, c),
+                                padded.as_ptr().add(shift), (1, hp * wp),
+                                Threads::All,
+                            ),
                         }
                     }
                 }
@@ -701,9 +766,10 @@ impl ConvOp {
                 unsafe {
                     gemm_into(
                         (co, rows * wo, ckk),
-                        yo.as_mut_ptr().add(r0 * wo), hw_o, false,
+                        yo.as_mut_ptr().add(r0 * wo), hw_o, (false, one::<T>()),
                         wt.as_ptr(), (1, ckk),
                         cols.as_ptr(), (1, rows * wo),
+                        Threads::All,
                     );
                 }
             });
@@ -789,9 +855,10 @@ impl ConvOp {
                     unsafe {
                         gemm_into(
                             (ckk, nc, g.co),
-                            dcols.as_mut_ptr(), nc, false,
+                            dcols.as_mut_ptr(), nc, (false, one::<T>()),
                             wt.as_ptr(), (ckk, 1),
                             gi.as_ptr().add(r0 * wo), (1, hw_o),
+                            Threads::All,
                         );
                     }
                     g.col2im_add(&dcols[..ckk * nc], r0, rows, dxi);
@@ -811,9 +878,10 @@ impl ConvOp {
                 unsafe {
                     gemm_into(
                         (g.co, ckk, rows * wo),
-                        dw.as_mut_ptr(), ckk, true,
+                        dw.as_mut_ptr(), ckk, (true, one::<T>()),
                         gm.as_ptr().add(i * g.out_len() + r0 * wo), (1, hw_o),
                         cols.as_ptr(), (rows * wo, 1),
+                        Threads::All,
                     );
                 }
             });

@@ -39,6 +39,39 @@ impl Module for LayerNorm {
     }
 }
 
+/// The residual step `x + y·scale` (LayerScale), `scale` over the last dimension: one parallel pass on the CPU for
+/// untracked f32 (the composed form is two serial passes), the composed form otherwise.
+pub fn add_scaled(x: &Tensor, y: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    if untracked_cpu_f32(&[x, y, scale]) && x.dims() == y.dims() {
+        x.contiguous()?.apply_op3_no_bwd(&y.contiguous()?, &scale.contiguous()?, &AddScaled)
+    } else {
+        x + y.broadcast_mul(scale)?
+    }
+}
+
+struct AddScaled;
+
+impl CustomOp3 for AddScaled {
+    fn name(&self) -> &'static str {
+        "add-scaled"
+    }
+
+    fn cpu_fwd(&self, sx: &CpuStorage, lx: &Layout, sy: &CpuStorage, ly: &Layout, ss: &CpuStorage, ls: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, y, s) = (contiguous_slice::<f32>(sx, lx, "add_scaled")?, contiguous_slice::<f32>(sy, ly, "add_scaled")?, contiguous_slice::<f32>(ss, ls, "add_scaled")?);
+        let dim = s.len();
+        if dim == 0 || x.len() != y.len() || lx.shape().dims().last() != Some(&dim) {
+            bail!("add_scaled: {:?} + {:?} * {:?} do not fit", lx.shape(), ly.shape(), ls.shape());
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(dim).zip(x.par_chunks(dim).zip(y.par_chunks(dim))).for_each(|(o, (xr, yr))| {
+            for (((o, &xv), &yv), &sv) in o.iter_mut().zip(xr).zip(yr).zip(s) {
+                *o = xv + yv * sv;
+            }
+        });
+        Ok((CpuStorage::F32(out), lx.shape().clone()))
+    }
+}
+
 /// Linear layer with PyTorch's [out, in] weight and a bias. Leading dimensions are folded into one
 /// matrix product (candle_nn::Linear runs one small product per leading index, which left the per-view
 /// blocks of the backbone well below the gemm's throughput).
@@ -62,11 +95,12 @@ impl Module for Linear {
             if weight.len() != n * k {
                 bail!("linear: cannot read the {n}x{k} weight for bf16");
             }
-            x2.contiguous()?.apply_op1_no_bwd(&Bf16Linear { weight: weight.as_slice(), n, k })?
+            x2.contiguous()?.apply_op1_no_bwd(&Bf16Linear { weight: weight.as_slice(), n, k })?.broadcast_add(&self.bias)?
+        } else if untracked_cpu_f32(&[&x2, &self.weight, &self.bias]) {
+            x2.contiguous()?.apply_op3_no_bwd(&self.weight.contiguous()?, &self.bias.contiguous()?, &LinearF32)?
         } else {
-            x2.matmul(&self.weight.t()?)?
+            x2.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?
         };
-        let y = y.broadcast_add(&self.bias)?;
         let mut out_dims = lead.to_vec();
         out_dims.push(self.weight.dim(0)?);
         y.reshape(out_dims)
@@ -80,8 +114,36 @@ pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
 /// Whether a product of these f32 CPU tensors runs in bf16: only under `--dtype bf16` and never for tracked
 /// tensors (training keeps f32 and its gradients).
 pub(crate) fn bf16_product(ts: &[&Tensor]) -> bool {
-    blas::precision() == Precision::Bf16
-        && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
+    blas::precision() == Precision::Bf16 && untracked_cpu_f32(ts)
+}
+
+fn untracked_cpu_f32(ts: &[&Tensor]) -> bool {
+    ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
+}
+
+/// `x[m, k] · weightᵀ + bias` in one product: the output starts as the bias rows and the product accumulates into
+/// it (a separate single-threaded bias pass over the [m, n] output cost as much as a small product).
+struct LinearF32;
+
+impl CustomOp3 for LinearF32 {
+    fn name(&self) -> &'static str {
+        "linear-f32"
+    }
+
+    fn cpu_fwd(&self, sx: &CpuStorage, lx: &Layout, sw: &CpuStorage, lw: &Layout, sb: &CpuStorage, lb: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (contiguous_slice::<f32>(sx, lx, "linear")?, contiguous_slice::<f32>(sw, lw, "linear")?, contiguous_slice::<f32>(sb, lb, "linear")?);
+        let ((m, k), (n, kw)) = (lx.shape().dims2()?, lw.shape().dims2()?);
+        if k != kw || b.len() != n {
+            bail!("linear: input {:?}, weight {:?}, bias {:?} do not fit", lx.shape(), lw.shape(), lb.shape());
+        }
+        let mut y = vec![0f32; m * n];
+        y.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
+        // SAFETY: x is [m, k] row-major, the weight [n, k] row-major read transposed, y is [m, n].
+        unsafe {
+            gemm_into((m, n, k), y.as_mut_ptr(), n, (true, 1.0), x.as_ptr(), (1, k), w.as_ptr(), (k, 1), Threads::All);
+        }
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
 }
 
 /// `x[m, k] · weightᵀ` with a bf16 copy of the [n, k] weight (x rounded to bf16, f32 accumulation).

@@ -186,7 +186,7 @@ impl CustomOp3 for CpuAttention {
                     let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * row_scale;
                     let mut sum = 0f32;
                     for x in row.iter_mut() {
-                        *x = exp_nonpositive(*x * row_scale - max);
+                        *x = (*x * row_scale - max).exp();
                         sum += *x;
                     }
                     let inv = 1.0 / sum;
@@ -222,36 +222,8 @@ impl CustomOp3 for CpuAttention {
     }
 }
 
-/// `e^x` for the softmax's `x <= 0`, within 2 ulp of `f32::exp` (Cephes' expf: exponent by a rounding trick,
-/// degree-6 polynomial on the remainder). Branch-free, so the row loop vectorises; libm's scalar `expf` was 5 %
-/// of a DA3-LARGE forward. Values below -87 give ~1e-38 instead of 0, below anything a softmax row can see.
-#[inline(always)]
-fn exp_nonpositive(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding and subtracting it rounds to the nearest integer
-    let x = x.max(-87.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
-    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r
-        + 5.000_000_1e-1;
-    let y = p * r * r + r + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
-}
-
 #[cfg(test)]
 mod tests {
-    #[test]
-    fn fast_exp_is_within_two_ulp() {
-        let mut worst = 0f64;
-        for i in 0..=200_000 {
-            let x = -87.0 * i as f32 / 200_000.0;
-            let (fast, exact) = (super::exp_nonpositive(x) as f64, (x as f64).exp());
-            worst = worst.max((fast - exact).abs() / exact);
-        }
-        assert!(worst < 2.5e-7, "worst relative error {worst}");
-        assert_eq!(super::exp_nonpositive(0.0), 1.0);
-    }
-
     use super::*;
     use candle_core::Device;
 

@@ -96,8 +96,6 @@ impl Module for Linear {
                 bail!("linear: cannot read the {n}x{k} weight for bf16");
             }
             x2.contiguous()?.apply_op1_no_bwd(&Bf16Linear { weight: weight.as_slice(), n, k })?.broadcast_add(&self.bias)?
-        } else if untracked_cpu_f32(&[&x2, &self.weight, &self.bias]) {
-            x2.contiguous()?.apply_op3_no_bwd(&self.weight.contiguous()?, &self.bias.contiguous()?, &LinearF32)?
         } else {
             x2.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?
         };
@@ -119,31 +117,6 @@ pub(crate) fn bf16_product(ts: &[&Tensor]) -> bool {
 
 fn untracked_cpu_f32(ts: &[&Tensor]) -> bool {
     ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
-}
-
-/// `x[m, k] · weightᵀ + bias` in one product: the output starts as the bias rows and the product accumulates into
-/// it (a separate single-threaded bias pass over the [m, n] output cost as much as a small product).
-struct LinearF32;
-
-impl CustomOp3 for LinearF32 {
-    fn name(&self) -> &'static str {
-        "linear-f32"
-    }
-
-    fn cpu_fwd(&self, sx: &CpuStorage, lx: &Layout, sw: &CpuStorage, lw: &Layout, sb: &CpuStorage, lb: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, w, b) = (contiguous_slice::<f32>(sx, lx, "linear")?, contiguous_slice::<f32>(sw, lw, "linear")?, contiguous_slice::<f32>(sb, lb, "linear")?);
-        let ((m, k), (n, kw)) = (lx.shape().dims2()?, lw.shape().dims2()?);
-        if k != kw || b.len() != n {
-            bail!("linear: input {:?}, weight {:?}, bias {:?} do not fit", lx.shape(), lw.shape(), lb.shape());
-        }
-        let mut y = vec![0f32; m * n];
-        y.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
-        // SAFETY: x is [m, k] row-major, the weight [n, k] row-major read transposed, y is [m, n].
-        unsafe {
-            gemm_into((m, n, k), y.as_mut_ptr(), n, (true, 1.0), x.as_ptr(), (1, k), w.as_ptr(), (k, 1), Threads::All);
-        }
-        Ok((CpuStorage::F32(y), Shape::from((m, n))))
-    }
 }
 
 /// `x[m, k] · weightᵀ` with a bf16 copy of the [n, k] weight (x rounded to bf16, f32 accumulation).

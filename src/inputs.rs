@@ -1,7 +1,14 @@
-//! Collecting the input views from the command line: files, and directories sorted by file name.
+//! Collecting the input views from the command line: image files, directories of images (sorted by file name),
+//! video files (sampled frames, see `video`) and posed scenes (COLMAP, nerfstudio: see `scene`).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use std::path::{Path, PathBuf};
+
+use crate::export::cameras::CameraFile;
+use crate::progress::Stage;
+
+pub mod scene;
+pub mod video;
 
 pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "bmp", "tif", "tiff", "webp"];
 
@@ -43,11 +50,19 @@ pub fn collect_images(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+fn stem(p: &Path) -> String {
+    p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "view".into())
+}
+
 /// Unique view names from file stems (`a.png`, `a.jpg` -> `a`, `a_1`), used for output file names.
 pub fn view_names(paths: &[PathBuf]) -> Vec<String> {
-    let mut names: Vec<String> = Vec::with_capacity(paths.len());
-    for p in paths {
-        let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "view".into());
+    unique_names(paths.iter().map(|p| stem(p)).collect())
+}
+
+/// `a`, `a` -> `a`, `a_1`.
+fn unique_names(wanted: Vec<String>) -> Vec<String> {
+    let mut names: Vec<String> = Vec::with_capacity(wanted.len());
+    for stem in wanted {
         let mut name = stem.clone();
         let mut k = 1;
         while names.contains(&name) {
@@ -57,4 +72,78 @@ pub fn view_names(paths: &[PathBuf]) -> Vec<String> {
         names.push(name);
     }
     names
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct InputOptions {
+    /// which frames of a video are taken
+    pub sampling: video::Sampling,
+    /// condition the model on the cameras of the (one) scene input
+    pub use_known_cameras: bool,
+}
+
+/// The views of a run: image files in order, their unique names, and with `use_known_cameras` the scene's
+/// cameras under those names.
+pub struct Views {
+    pub paths: Vec<PathBuf>,
+    pub names: Vec<String>,
+    pub cameras: Option<CameraFile>,
+    /// decoded video frames, removed when the views are dropped
+    _frames: Vec<video::FrameDir>,
+}
+
+/// Expands INPUT...: an image file, a directory of images, a video, a COLMAP folder or a transforms.json.
+pub fn collect(inputs: &[PathBuf], opts: &InputOptions) -> Result<Views> {
+    ensure!(!inputs.is_empty(), "no input given: pass images, a directory of images, videos or a posed scene");
+    if opts.use_known_cameras {
+        // one scene: cameras of different scenes live in different world frames
+        ensure!(
+            inputs.len() == 1 && scene::format(&inputs[0]).is_some(),
+            "--use-known-cameras takes one input, a COLMAP folder or a nerfstudio transforms.json (got {})",
+            inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    let (mut paths, mut names, mut dirs, mut posed) = (Vec::new(), Vec::new(), Vec::new(), None);
+    for input in inputs {
+        ensure!(input.exists(), "cannot read input {}: no such file or directory", input.display());
+        if let Some(format) = scene::format(input) {
+            let s = scene::read(input, format)?;
+            // COLMAP names may hold sub-folders; a view name is a file name
+            names.extend(s.frames.iter().map(|f| f.name.replace(['/', '\\'], "_")));
+            paths.extend(s.frames.iter().map(|f| f.image.clone()));
+            posed = opts.use_known_cameras.then_some(s.frames);
+        } else if input.is_file() && video::is_video(input) {
+            let stage = Stage::start(format!("decoding {}", input.display()));
+            let frames = video::extract(input, opts.sampling)?;
+            stage.finish();
+            eprintln!("{}", describe(input, &frames));
+            names.extend(frames.paths.iter().map(|p| stem(p)));
+            paths.extend(frames.paths);
+            dirs.push(frames.dir);
+        } else {
+            let images = collect_images(std::slice::from_ref(input))?;
+            names.extend(images.iter().map(|p| stem(p)));
+            paths.extend(images);
+        }
+    }
+    let names = unique_names(names);
+    let cameras = posed.map(|frames| CameraFile {
+        cameras: frames.iter().zip(&names).map(|(f, n)| scene::camera_record(n, f)).collect(),
+    });
+    Ok(Views { paths, names, cameras, _frames: dirs })
+}
+
+/// `a.mp4: 1920x1080, 29.97 fps, 900 frames; took 32 at 0.00-29.99 s`
+fn describe(input: &Path, f: &video::Frames) -> String {
+    let (w, h) = f.info.display_size();
+    let t = f.timestamps();
+    format!(
+        "{}: {w}x{h}, {:.3} fps, {} frames; took {} at {:.2}-{:.2} s",
+        input.display(),
+        f.info.fps,
+        f.info.frames,
+        t.len(),
+        t[0],
+        t[t.len() - 1]
+    )
 }

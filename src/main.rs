@@ -5,6 +5,7 @@ use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 
 use nodrift3r::export::{self, ExportFormat};
+use nodrift3r::inputs::{video::Sampling, InputOptions};
 use nodrift3r::pipeline::{ComputeDevice, Engine, ReconstructOptions};
 use nodrift3r::weights::DEFAULT_MODEL;
 
@@ -460,7 +461,9 @@ fn bench(args: BenchArgs) -> Result<()> {
 
 #[derive(Args)]
 struct ReconstructArgs {
-    /// Image files and/or directories of images (a directory is read in file-name order).
+    /// Image files, directories of images (read in file-name order), video files (mp4, mov, webm, avi, mkv:
+    /// sampled frames, decoded by the `ffmpeg` program), or one posed scene: a COLMAP folder or a nerfstudio
+    /// transforms.json (its images; its cameras with --use-known-cameras).
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Model folder (config.json + model.safetensors) or an HF repo id.
@@ -487,6 +490,16 @@ struct ReconstructArgs {
     /// Known cameras (a cameras.json for the input images) that condition the model.
     #[arg(long)]
     cameras: Option<PathBuf>,
+    /// Condition the model on the cameras of the scene input (a COLMAP folder or transforms.json), as --cameras.
+    #[arg(long, conflicts_with = "cameras")]
+    use_known_cameras: bool,
+    /// Video input: frames per second of video time to take.
+    #[arg(long, conflicts_with = "max_frames")]
+    fps: Option<f64>,
+    /// Video input: take at most N frames, evenly spaced over the whole video (default: 32; all frames of a
+    /// shorter video).
+    #[arg(long)]
+    max_frames: Option<usize>,
     /// CPU threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -524,14 +537,21 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
     if args.output.exists() && !args.output.is_dir() {
         anyhow::bail!("output {} exists and is not a directory", args.output.display());
     }
-    let paths = nodrift3r::inputs::collect_images(&args.inputs)?;
-    let engine = Engine::load(&args.model, device)?;
-    eprintln!("loaded model {} in {:.2}s", engine.origin, engine.load_time.as_secs_f64());
+    let sampling = match (args.fps, args.max_frames) {
+        (Some(f), _) => Sampling::Fps(f),
+        (None, Some(n)) => Sampling::MaxFrames(n),
+        (None, None) => Sampling::default(),
+    };
+    let input_options = InputOptions { sampling, use_known_cameras: args.use_known_cameras };
     let conditioning = match &args.cameras {
         Some(p) => Some(export::cameras::read_cameras(p)?),
         None => None,
     };
-    let run = engine.reconstruct_files(&paths, conditioning.as_ref(), &options)?;
+    let views = nodrift3r::inputs::collect(&args.inputs, &input_options)?;
+    let engine = Engine::load(&args.model, device)?;
+    eprintln!("loaded model {} in {:.2}s", engine.origin, engine.load_time.as_secs_f64());
+    let known = conditioning.as_ref().or(views.cameras.as_ref());
+    let run = engine.reconstruct_views(&views.paths, &views.names, known, &options)?;
     std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;
     let written = run.export(&args.output, &formats, args.seed)?;
     eprintln!("{}", run.summary());

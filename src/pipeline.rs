@@ -106,12 +106,22 @@ impl Engine {
         Ok(Self { model, device, origin: spec.to_string(), load_time: start.elapsed() })
     }
 
-    /// Reads the images (with clear errors per file) and reconstructs them.
+    /// Reads the images (with clear errors per file) and reconstructs them, named by their file stems.
     pub fn reconstruct_files(&self, paths: &[PathBuf], cameras: Option<&CameraFile>, opts: &ReconstructOptions) -> Result<Run> {
+        self.reconstruct_views(paths, &crate::inputs::view_names(paths), cameras, opts)
+    }
+
+    /// [`Self::reconstruct_files`] with the view names given (`cameras` are matched by them).
+    pub fn reconstruct_views(
+        &self,
+        paths: &[PathBuf],
+        names: &[String],
+        cameras: Option<&CameraFile>,
+        opts: &ReconstructOptions,
+    ) -> Result<Run> {
         let t = Instant::now();
         let images = paths.iter().map(|p| preprocess::load_rgb8(p)).collect::<Result<Vec<_>>>()?;
-        let names = crate::inputs::view_names(paths);
-        let mut run = self.reconstruct(&images, &names, cameras, opts)?;
+        let mut run = self.reconstruct(&images, names, cameras, opts)?;
         run.timings.stages.insert(0, ("read", t.elapsed().saturating_sub(run.timings.stages.iter().map(|s| s.1).sum::<Duration>())));
         Ok(run)
     }

@@ -4,6 +4,7 @@
 //! subprocesses rather than linked: FFmpeg is maintained, decodes every codec and container people have, and a
 //! subprocess needs no C library or headers at cargo build time (the bindings crates do). PNG files rather than
 //! raw RGB through a pipe: each file carries its own size, so rotation and odd sizes need no guessing here.
+//! FFmpeg 5.1 or newer (`-fps_mode`; Debian 12, Ubuntu 24.04).
 //!
 //! Sampling is by frame index: `--max-frames N` takes N frames evenly spaced over the whole video, `--fps F` one
 //! frame every 1/F s of video time (index = time x the stream's average frame rate, so a constant frame rate is

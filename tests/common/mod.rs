@@ -1,6 +1,7 @@
 //! Shared helpers of the parity tests: reference traces recorded by scripts/make_da3_fixtures.py.
 #![allow(dead_code)]
 
+pub mod cli;
 pub mod train;
 
 use anyhow::{ensure, Context, Result};

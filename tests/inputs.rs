@@ -15,11 +15,20 @@ fn make_video(dir: &Path, name: &str, codec: &[&str], rotate: Option<i32>) -> Pa
     let mut c = Command::new("ffmpeg");
     c.args(["-v", "error", "-nostdin", "-y", "-f", "lavfi", "-i", "nullsrc=s=64x48:r=10:d=3,geq=r='N*8':g=128:b=40"]);
     c.args(codec).args(["-pix_fmt", "yuv420p"]);
-    if let Some(r) = rotate {
-        c.arg("-metadata:s:v:0").arg(format!("rotate={r}"));
-    }
-    let out = c.arg(&path).output().expect("the tests need the ffmpeg program: apt-get install ffmpeg");
+    let encoded = if rotate.is_some() { dir.join(format!("unrotated_{name}")) } else { path.clone() };
+    let out = c.arg(&encoded).output().expect("the tests need the ffmpeg program: apt-get install ffmpeg");
     assert!(out.status.success(), "ffmpeg: {}", String::from_utf8_lossy(&out.stderr));
+    if let Some(r) = rotate {
+        // FFmpeg 5.1 writes the rotation (a display matrix) only when remuxing, not while encoding
+        let out = Command::new("ffmpeg")
+            .args(["-v", "error", "-nostdin", "-y", "-i"])
+            .arg(&encoded)
+            .args(["-c", "copy", "-metadata:s:v:0", &format!("rotate={r}")])
+            .arg(&path)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "ffmpeg: {}", String::from_utf8_lossy(&out.stderr));
+    }
     path
 }
 

@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 
-use nodrift3r::export::{self, ExportFormat};
+use nodrift3r::export;
 use nodrift3r::pipeline::{ComputeDevice, Engine, ReconstructOptions};
 use nodrift3r::weights::DEFAULT_MODEL;
 
@@ -481,7 +481,8 @@ struct ReconstructArgs {
     /// Solve the cameras from the predicted ray maps instead of the camera decoder.
     #[arg(long)]
     use_ray_pose: bool,
-    /// Comma list of npz, cameras, points, gs_ply.
+    /// Comma list of what to write (npz: results.npz, cameras: cameras.json, points: points.ply, gs_ply:
+    /// gaussians.ply, glb: scene.glb, spz: gaussians.spz, splat: gaussians.splat).
     #[arg(long, default_value = "npz,cameras,points")]
     export: String,
     /// Known cameras (a cameras.json for the input images) that condition the model.
@@ -516,7 +517,7 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
         method: args.process_res_method.parse()?,
         strategy: args.ref_view_strategy.parse()?,
         use_ray_pose: args.use_ray_pose,
-        infer_gs: formats.contains(&ExportFormat::Gaussians),
+        infer_gs: formats.iter().any(|f| f.needs_gaussians()),
         seed: args.seed,
     };
     anyhow::ensure!(args.process_res >= 14, "--process-res must be at least 14");

@@ -251,24 +251,28 @@ impl Run {
     /// before the first file is written, so an export that cannot be made leaves no output at all.
     pub fn export(&self, out_dir: &Path, formats: &[ExportFormat], seed: u64) -> Result<Vec<PathBuf>> {
         let pred = &self.prediction;
+        // shared by points.ply and scene.glb, and by the three Gaussian formats
+        let points = match formats.iter().any(|f| matches!(f, ExportFormat::Points | ExportFormat::Glb)) {
+            true => Some(export::points::colored_points(pred, &export::points::PointsOptions { seed, ..Default::default() })?),
+            false => None,
+        };
+        let splats = match formats.iter().any(|f| f.needs_gaussians()) {
+            true => Some(export::gaussians::to_splats(pred)?),
+            false => None,
+        };
+        let (points, splats) = (points.as_ref(), splats.as_ref());
         let mut payloads: Vec<(PathBuf, Vec<u8>)> = Vec::new();
         for f in formats {
-            match f {
-                ExportFormat::Npz => {} // encoded straight to its file below
-                ExportFormat::Cameras => {
-                    let cams = export::cameras::cameras_of(pred)?;
-                    payloads.push((out_dir.join("cameras.json"), serde_json::to_vec_pretty(&cams)?));
-                }
-                ExportFormat::Points => {
-                    let opts = export::points::PointsOptions { seed, ..Default::default() };
-                    let pts = export::points::colored_points(pred, &opts)?;
-                    payloads.push((out_dir.join("points.ply"), export::points::points_ply_bytes(&pts)));
-                }
-                ExportFormat::Gaussians => {
-                    let splats = export::gaussians::to_splats(pred)?;
-                    payloads.push((out_dir.join("gaussians.ply"), splat_wgpu::ply::to_ply_bytes(&splats)?));
-                }
-            }
+            let (name, bytes) = match f {
+                ExportFormat::Npz => continue, // encoded straight to its file below
+                ExportFormat::Cameras => ("cameras.json", serde_json::to_vec_pretty(&export::cameras::cameras_of(pred)?)?),
+                ExportFormat::Points => ("points.ply", export::points::points_ply_bytes(points.unwrap())),
+                ExportFormat::Glb => ("scene.glb", export::glb::to_glb_bytes(&export::glb::scene_of(pred, points.unwrap())?)?),
+                ExportFormat::Gaussians => ("gaussians.ply", splat_wgpu::ply::to_ply_bytes(splats.unwrap())?),
+                ExportFormat::Spz => ("gaussians.spz", export::spz::to_spz_bytes(splats.unwrap())?),
+                ExportFormat::Splat => ("gaussians.splat", export::splat::to_splat_bytes(splats.unwrap())?),
+            };
+            payloads.push((out_dir.join(name), bytes));
         }
         let mut written = Vec::new();
         if formats.contains(&ExportFormat::Npz) {

@@ -3,9 +3,12 @@
 
 pub mod cameras;
 pub mod gaussians;
+pub mod glb;
 pub mod npz;
 pub mod points;
 pub mod scene_files;
+pub mod splat;
+pub mod spz;
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
@@ -34,6 +37,22 @@ pub enum ExportFormat {
     Cameras,
     Points,
     Gaussians,
+    /// binary glTF of the points and camera frusta
+    Glb,
+    /// Niantic's compressed Gaussians
+    Spz,
+    /// antimatter15's 32-byte Gaussians
+    Splat,
+}
+
+/// What `--export` takes (its help and its error message).
+pub const FORMAT_NAMES: &str = "npz | cameras | points | gs_ply | glb | spz | splat";
+
+impl ExportFormat {
+    /// Formats made from the Gaussian head's output (the network must be asked for it).
+    pub fn needs_gaussians(self) -> bool {
+        matches!(self, Self::Gaussians | Self::Spz | Self::Splat)
+    }
 }
 
 impl std::str::FromStr for ExportFormat {
@@ -44,7 +63,10 @@ impl std::str::FromStr for ExportFormat {
             "cameras" => Self::Cameras,
             "points" => Self::Points,
             "gs_ply" | "gaussians" => Self::Gaussians,
-            other => anyhow::bail!("unknown export format `{other}` (npz | cameras | points | gs_ply)"),
+            "glb" => Self::Glb,
+            "spz" => Self::Spz,
+            "splat" => Self::Splat,
+            other => anyhow::bail!("unknown export format `{other}` ({FORMAT_NAMES})"),
         })
     }
 }

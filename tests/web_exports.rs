@@ -99,7 +99,8 @@ fn floats(b: &[u8]) -> Vec<[f32; 3]> {
 #[test]
 fn glb_holds_the_points_and_frusta_in_gltf_axes() {
     let (pred, dir) = exported();
-    let (doc, bin) = read_glb(&std::fs::read(dir.join("scene.glb")).unwrap());
+    let bytes = std::fs::read(dir.join("scene.glb")).unwrap();
+    let (doc, bin) = read_glb(&bytes);
     let (xyz_cv, rgb) = ply_points(&dir.join("points.ply"));
     let a: Vec<Vec<f64>> = serde_json::from_value(doc["scenes"][0]["extras"]["world_to_gltf"].clone()).unwrap();
     let a = nalgebra::Matrix4::from_fn(|r, c| a[r][c]);

@@ -7,6 +7,7 @@
 //! - `model`      — backbone (DINOv2 + cross-view attention), heads, camera enc/dec, Gaussian adapter
 //! - `geometry`   — poses, quaternions, the ray->pose solver, depth->points
 //! - `export`     — npz / cameras.json / ply writers
+//! - `view`       — the local web viewer (`nodrift3r view`)
 pub mod model;
 pub mod config;
 pub mod weights;
@@ -22,3 +23,4 @@ pub mod render;
 pub mod train;
 pub mod data;
 pub mod eval;
+pub mod view;

@@ -35,6 +35,33 @@ enum Command {
     /// Evaluate models on posed scenes at several view counts: pose accuracy (both protocols), rendering quality of
     /// held-out views, depth accuracy; writes metrics.json, table.md, drift.png and the renders.
     Eval(EvalArgs),
+    /// Serve a local web page showing a reconstruction folder's Gaussians (or points) and cameras.
+    View(ViewArgs),
+}
+
+#[derive(Args)]
+struct ViewArgs {
+    /// The folder `reconstruct -o` wrote: gaussians.ply (else points.ply) and cameras.json.
+    out: PathBuf,
+    /// Address to listen on (127.0.0.1: this machine only).
+    #[arg(long, default_value = "127.0.0.1")]
+    host: String,
+    /// Port (0: any free port).
+    #[arg(long, default_value_t = 8080)]
+    port: u16,
+}
+
+fn view(a: ViewArgs) -> Result<()> {
+    let scene = nodrift3r::view::SceneFiles::discover(&a.out)?;
+    let (kind, count, cameras) = (scene.kind.file_name(), scene.count, scene.cameras);
+    let server = nodrift3r::view::serve(scene, &a.host, a.port)?;
+    let addr = server.local_addr()?;
+    match cameras {
+        Some(n) => eprintln!("serving {} ({count} vertices) and {n} cameras from {}; Ctrl-C stops", kind, a.out.display()),
+        None => eprintln!("serving {} ({count} vertices) from {} (no cameras.json); Ctrl-C stops", kind, a.out.display()),
+    }
+    println!("http://{addr}/");
+    server.run()
 }
 
 #[derive(Args)]
@@ -662,6 +689,7 @@ fn main() {
         Command::Synthesize(a) => synthesize(a),
         Command::Metrics(a) => metrics(a),
         Command::Eval(a) => eval(a),
+        Command::View(a) => view(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -211,6 +211,16 @@ const SYNTHETIC_CAMERAS: &str = r#"{"cameras": [
            [-0.106265452, 0.0708436347, 0.9918108858, -1.1441247004], [0,0,0,1]]}
 ]}"#;
 
+/// A temporary folder holding OUT/ = `n` synthetic Gaussians and the two cameras: (folder, OUT).
+fn synthetic_out(tag: &str, n: usize) -> (PathBuf, PathBuf) {
+    let dir = temp_dir(tag);
+    let out = dir.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    splat_wgpu::ply::write_ply(&out.join("gaussians.ply"), &synthetic_gaussians(n)).unwrap();
+    std::fs::write(out.join("cameras.json"), SYNTHETIC_CAMERAS).unwrap();
+    (dir, out)
+}
+
 /// PSNR bounds of the page against `render` (CPU reference) through the same camera. Both follow gsplat's rules;
 /// the page composites back to front in an 8-bit framebuffer (rounding at every blend) and does not stop at
 /// T <= 1e-4. Measured (Chromium 156, SwiftShader): synthetic 55.1 / 51.7 dB (front / side, max 3 levels),
@@ -228,15 +238,13 @@ fn assert_matches(viewer: &Viewer, camera: &str, size: (u32, u32), bg: &str, ref
 
 #[test]
 fn page_matches_render_through_each_camera() {
-    let dir = temp_dir("synthetic");
-    let out = dir.join("out");
-    std::fs::create_dir_all(&out).unwrap();
-    splat_wgpu::ply::write_ply(&out.join("gaussians.ply"), &synthetic_gaussians(1500)).unwrap();
-    std::fs::write(out.join("cameras.json"), SYNTHETIC_CAMERAS).unwrap();
+    let (dir, out) = synthetic_out("synthetic", 1500);
     let bg = "0.1,0.2,0.3";
     render(&out.join("gaussians.ply"), &out.join("cameras.json"), bg, &dir.join("render"));
     let viewer = Viewer::start(&out);
     assert_eq!(page_title(&viewer, "camera=side&ui=0"), "nodrift3r view: side (ready)");
+    let unknown = page_title(&viewer, "camera=nope");
+    assert!(unknown.starts_with("error: no camera named \"nope\""), "an unknown camera gives `{unknown}`");
     for (camera, size) in [("front", (256, 192)), ("side", (200, 160))] {
         assert_matches(&viewer, camera, size, bg, &dir.join("render"), PSNR_SYNTHETIC, &dir);
     }
@@ -290,11 +298,7 @@ fn reconstruction_and_its_points_in_the_page() {
 
 #[test]
 fn serves_the_page_and_only_the_scene_files() {
-    let dir = temp_dir("http");
-    let out = dir.join("out");
-    std::fs::create_dir_all(&out).unwrap();
-    splat_wgpu::ply::write_ply(&out.join("gaussians.ply"), &synthetic_gaussians(10)).unwrap();
-    std::fs::write(out.join("cameras.json"), SYNTHETIC_CAMERAS).unwrap();
+    let (dir, out) = synthetic_out("http", 10);
     std::fs::write(out.join("results.npz"), b"not for the browser").unwrap();
     std::fs::write(dir.join("secret.txt"), b"outside OUT").unwrap();
     let viewer = Viewer::start(&out);
@@ -343,9 +347,7 @@ fn bad_folders_and_busy_ports_are_clear_errors() {
         assert!(!o.status.success(), "view {} succeeded", folder.display());
         assert!(stderr(&o).contains(needle), "view {}: expected `{needle}` in: {}", folder.display(), stderr(&o));
     }
-    let ok = dir.join("ok");
-    std::fs::create_dir_all(&ok).unwrap();
-    splat_wgpu::ply::write_ply(&ok.join("gaussians.ply"), &synthetic_gaussians(3)).unwrap();
+    let (_, ok) = synthetic_out("port", 3);
     let busy = TcpListener::bind("127.0.0.1:0").unwrap();
     let port = busy.local_addr().unwrap().port();
     let o = bin().arg("view").arg(&ok).args(["--port", &port.to_string()]).output().unwrap();

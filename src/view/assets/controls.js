@@ -33,18 +33,17 @@ export class Controls {
     this.drag.y = e.clientY;
     this.drag.moved += Math.abs(dx) + Math.abs(dy);
     const v = this.getView();
-    const [right] = axesOf(v);
     if (this.drag.pan && this.mode === 'orbit') {
-      const [, down] = axesOf(v);
+      const [right, down] = axesOf(v);
       const k = norm(sub(this.pivot, eyeOf(v))) / this.canvas.clientHeight;
       const shift = add(scale(right, -dx * k), scale(down, -dy * k));
       this.pivot = add(this.pivot, shift);
       return this.setView(placed(v.R, add(eyeOf(v), shift), v.K));
     }
-    const Q = rotation(right, dy * 0.005); // pitch about the camera's x axis
-    const yaw = rotation(this.worldUp, -dx * 0.005);
+    // yaw about the world's up, then pitch about the camera's (new) x axis, both through the pivot or the eye
     const about = this.mode === 'orbit' ? this.pivot : eyeOf(v);
-    this.setView(rotatedAbout(rotatedAbout(v, yaw, about), Q, about));
+    const yawed = rotatedAbout(v, rotation(this.worldUp, -dx * 0.005), about);
+    this.setView(rotatedAbout(yawed, rotation(axesOf(yawed)[0], dy * 0.005), about));
   }
 
   wheel(e) {

@@ -138,7 +138,7 @@ fn browse(url: &str, width: u32, height: u32, args: &[String], tag: &str) -> Out
 
 /// The page looking through `camera` (no panel, no frusta unless `ui`), as a screenshot of the camera's size.
 fn screenshot(viewer: &Viewer, camera: &str, (w, h): (u32, u32), bg: &str, ui: bool, dir: &Path) -> RgbImage {
-    let png = dir.join(format!("{camera}-ui{}.png", ui as u8));
+    let png = dir.join(format!("{camera}-{w}x{h}-ui{}.png", ui as u8));
     let url = format!("{}?camera={camera}&bg={bg}{}", viewer.url, if ui { "" } else { "&ui=0" });
     let o = browse(&url, w, h, &[format!("--screenshot={}", png.display())], camera);
     assert!(png.is_file(), "chromium wrote no screenshot of {url}: {}", stderr(&o));
@@ -248,11 +248,13 @@ fn page_matches_render_through_each_camera() {
     for (camera, size) in [("front", (256, 192)), ("side", (200, 160))] {
         assert_matches(&viewer, camera, size, bg, &dir.join("render"), PSNR_SYNTHETIC, &dir);
     }
-    // With the UI on, the "side" frustum is drawn where its apex (the side camera's centre) projects in "front".
-    let plain = screenshot(&viewer, "front", (256, 192), bg, false, &dir);
-    let ui = screenshot(&viewer, "front", (256, 192), bg, true, &dir);
-    let eye = SIDE_EYE;
-    let (u, v) = ((230.0 * eye[0] / eye[2] + 121.5) as u32, (215.0 * eye[1] / eye[2] + 99.0) as u32);
+    // With the UI on, the "side" frustum is drawn where its apex (the side camera's centre) projects in "front",
+    // here fitted into a window 2.5 times its size (the panel covers the left 220 pixels).
+    let big = (640, 480);
+    let plain = screenshot(&viewer, "front", big, bg, false, &dir);
+    let ui = screenshot(&viewer, "front", big, bg, true, &dir);
+    let [x, y, z] = SIDE_EYE;
+    let (u, v) = ((2.5 * (230.0 * x / z + 121.5)) as u32, (2.5 * (215.0 * y / z + 99.0)) as u32);
     let frustum = |img: &RgbImage| {
         (u - 2..=u + 2).flat_map(|x| (v - 2..=v + 2).map(move |y| (x, y))).any(|(x, y)| {
             let p = img.get_pixel(x, y).0;

@@ -235,10 +235,14 @@ pub fn preset_for_repo(repo: &str) -> Option<&'static str> {
 
 impl ModelConfig {
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read model config {}", path.display()))?;
-        let json: Value = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not valid JSON", path.display()))?;
-        Self::from_json(&json).with_context(|| format!("invalid model config {}", path.display()))
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read model config {}", path.display()))?;
+        Self::from_bytes(&bytes, &path.display().to_string())
+    }
+
+    /// [`ModelConfig::from_file`] on the file's bytes; `name` labels errors.
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
+        let json: Value = serde_json::from_slice(bytes).with_context(|| format!("{name} is not valid JSON"))?;
+        Self::from_json(&json).with_context(|| format!("invalid model config {name}"))
     }
 
     pub fn from_json(json: &Value) -> Result<Self> {
@@ -309,13 +313,23 @@ fn parse_model(cfg: &Value) -> Result<ModelConfig> {
     }
 }
 
+/// Bound of every size and index in a config: the largest preset's sizes are in the thousands, and keeping
+/// them below 2^24 keeps every product the model derives from them (4 * embed_dim, channel sums) in range.
+const MAX_CONFIG_INT: u64 = 1 << 24;
+
+/// A size or index of a config (see [`MAX_CONFIG_INT`]).
+fn config_int(x: &Value, key: &str) -> Result<usize> {
+    match x.as_u64() {
+        Some(u) if u <= MAX_CONFIG_INT => Ok(u as usize),
+        Some(u) => bail!("`{key}` = {u} is implausibly large (at most {MAX_CONFIG_INT})"),
+        None => bail!("`{key}` must hold non-negative integers, got {x}"),
+    }
+}
+
 fn get_usize(v: &Value, key: &str) -> Result<Option<usize>> {
     match v.get(key) {
         None | Some(Value::Null) => Ok(None),
-        Some(x) => x
-            .as_u64()
-            .map(|u| Some(u as usize))
-            .ok_or_else(|| anyhow!("`{key}` must be a non-negative integer, got {x}")),
+        Some(x) => config_int(x, key).map(Some),
     }
 }
 
@@ -329,7 +343,7 @@ fn start_index(v: &Value, key: &str) -> Result<Option<usize>> {
         None | Some(Value::Null) => Ok(None),
         Some(x) => match x.as_i64() {
             Some(-1) => Ok(None),
-            Some(i) if i >= 0 => Ok(Some(i as usize)),
+            Some(i) if i >= 0 => config_int(x, key).map(Some),
             _ => bail!("`{key}` must be -1 or a block index, got {x}"),
         },
     }
@@ -337,9 +351,7 @@ fn start_index(v: &Value, key: &str) -> Result<Option<usize>> {
 
 fn usize_list(v: &Value, key: &str) -> Result<Vec<usize>> {
     let arr = v.get(key).and_then(Value::as_array).ok_or_else(|| anyhow!("missing list `{key}`"))?;
-    arr.iter()
-        .map(|x| x.as_u64().map(|u| u as usize).ok_or_else(|| anyhow!("`{key}` must hold integers, got {x}")))
-        .collect()
+    arr.iter().map(|x| config_int(x, key)).collect()
 }
 
 fn parse_backbone(v: &Value) -> Result<BackboneConfig> {

@@ -22,3 +22,4 @@ pub mod render;
 pub mod train;
 pub mod data;
 pub mod eval;
+pub mod readers;

@@ -6,7 +6,8 @@
 //! LayerNorm (DA3_SPEC g): `output_conv2_aux.{1,2,3}.2.*` are read from `output_conv2_aux.0.2.*`.
 
 use anyhow::{bail, Context, Result};
-use candle_core::{safetensors::MmapedSafetensors, DType, Device, Shape, Tensor};
+use candle_core::safetensors::{BufferedSafetensors, MmapedSafetensors};
+use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::{var_builder::SimpleBackend, Init, VarBuilder};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -108,10 +109,37 @@ pub fn stored_name(name: &str) -> std::borrow::Cow<'_, str> {
     name.into()
 }
 
+/// Where a strict backend's tensors live: a mapped file or bytes in memory.
+enum Storage {
+    Mapped(MmapedSafetensors),
+    Buffer(BufferedSafetensors),
+}
+
+impl Storage {
+    fn get(&self, name: &str) -> candle_core::Result<safetensors::tensor::TensorView<'_>> {
+        match self {
+            Self::Mapped(st) => st.get(name),
+            Self::Buffer(st) => st.get(name),
+        }
+    }
+    fn load(&self, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Mapped(st) => st.load(name, dev),
+            Self::Buffer(st) => st.load(name, dev),
+        }
+    }
+    fn tensors(&self) -> Vec<(String, safetensors::tensor::TensorView<'_>)> {
+        match self {
+            Self::Mapped(st) => st.tensors(),
+            Self::Buffer(st) => st.tensors(),
+        }
+    }
+}
+
 /// Strict safetensors backend that records what the network consumed.
 pub struct StrictSafetensors {
     file: PathBuf,
-    st: MmapedSafetensors,
+    st: Storage,
     used: Arc<Mutex<BTreeSet<String>>>,
 }
 
@@ -120,7 +148,13 @@ impl StrictSafetensors {
         // SAFETY: the file is mapped read-only; modifying it while loaded is the user's error, as in candle.
         let st = unsafe { MmapedSafetensors::new(file) }
             .with_context(|| format!("{} is not a readable safetensors file", file.display()))?;
-        Ok(Self { file: file.to_path_buf(), st, used: Default::default() })
+        Ok(Self { file: file.to_path_buf(), st: Storage::Mapped(st), used: Default::default() })
+    }
+
+    /// [`StrictSafetensors::open`] on a file's bytes; `name` labels errors.
+    pub fn from_bytes(bytes: Vec<u8>, name: &str) -> Result<Self> {
+        let st = BufferedSafetensors::new(bytes).with_context(|| format!("{name} is not a readable safetensors file"))?;
+        Ok(Self { file: PathBuf::from(name), st: Storage::Buffer(st), used: Default::default() })
     }
 
     /// Names and shapes of every tensor in the file.

@@ -186,6 +186,28 @@ impl<'a> BodyReader<'a> {
     }
 }
 
+/// Every element count (up to the vertex element, the last one read) against the body's size: a row needs at
+/// least its scalars' bytes (one byte per value in ASCII), so a header that claims more rows than the file can
+/// hold is an error before any row is read or stored.
+fn check_counts(elements: &[Element], format: Format, body_len: usize, name: &str) -> Result<()> {
+    let mut need = 0u64;
+    for el in elements {
+        let row: u64 = el
+            .props
+            .iter()
+            .map(|p| match format {
+                Format::Ascii => 1,
+                _ => p.list.unwrap_or(p.ty).size() as u64,
+            })
+            .sum();
+        need = (el.count as u64).checked_mul(row).and_then(|b| b.checked_add(need)).unwrap_or(u64::MAX);
+        if need > body_len as u64 {
+            bail!("{name}: element `{}` claims {} rows, more than the {body_len} bytes of data can hold", el.name, el.count);
+        }
+    }
+    Ok(())
+}
+
 fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -224,6 +246,7 @@ pub fn parse_ply(bytes: &[u8], name: &str) -> Result<Gaussians> {
     let rest: Vec<usize> = (0..n_rest).map(|j| need(&format!("f_rest_{j}"))).collect::<Result<_>>()?;
 
     let body = &bytes[h.body_offset.min(bytes.len())..];
+    check_counts(&h.elements[..=vi], h.format, body.len(), name)?;
     let text;
     let mut rd = BodyReader { bytes, pos: h.body_offset, format: h.format, name, tokens: None, token_index: 0 };
     if h.format == Format::Ascii {
@@ -235,6 +258,9 @@ pub fn parse_ply(bytes: &[u8], name: &str) -> Result<Gaussians> {
     for (ei, el) in h.elements.iter().enumerate() {
         if ei > vi {
             break; // nothing after the vertices is needed
+        }
+        if el.props.is_empty() {
+            continue; // rows without properties hold no bytes
         }
         for r in 0..el.count {
             for (pi, p) in el.props.iter().enumerate() {

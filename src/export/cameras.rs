@@ -59,22 +59,26 @@ pub fn cameras_of(pred: &Prediction) -> Result<CameraFile> {
 
 /// Reads and validates a cameras file; errors name the file and the offending camera.
 pub fn read_cameras(path: &Path) -> Result<CameraFile> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let file: CameraFile =
-        serde_json::from_str(&text).with_context(|| format!("{} is not a valid cameras file", path.display()))?;
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    parse_cameras(&bytes, &path.display().to_string())
+}
+
+/// [`read_cameras`] on the file's bytes; `name` labels errors.
+pub fn parse_cameras(bytes: &[u8], name: &str) -> Result<CameraFile> {
+    let file: CameraFile = serde_json::from_slice(bytes).with_context(|| format!("{name} is not a valid cameras file"))?;
     if file.cameras.is_empty() {
-        bail!("{}: `cameras` is empty", path.display());
+        bail!("{name}: `cameras` is empty");
     }
     for (i, c) in file.cameras.iter().enumerate() {
         let finite = [c.fx, c.fy, c.cx, c.cy].iter().chain(c.w2c.iter().flatten()).all(|v| v.is_finite());
         if c.width == 0 || c.height == 0 || c.fx <= 0.0 || c.fy <= 0.0 || !finite {
-            bail!("{}: camera {i} (`{}`) needs positive width/height/fx/fy and finite values", path.display(), c.name);
+            bail!("{name}: camera {i} (`{}`) needs positive width/height/fx/fy and finite values", c.name);
         }
         if c.w2c[3] != [0.0, 0.0, 0.0, 1.0] {
-            bail!("{}: camera {i} (`{}`): the last w2c row must be [0, 0, 0, 1]", path.display(), c.name);
+            bail!("{name}: camera {i} (`{}`): the last w2c row must be [0, 0, 0, 1]", c.name);
         }
         if c.name.is_empty() || c.name.contains(['/', '\\']) {
-            bail!("{}: camera {i} needs a plain file name as `name`, got `{}`", path.display(), c.name);
+            bail!("{name}: camera {i} needs a plain file name as `name`, got `{}`", c.name);
         }
     }
     Ok(file)

@@ -72,40 +72,63 @@ pub fn read(path: &Path) -> Result<Scene> {
         .with_context(|| format!("{}: no images/ folder next to the sparse model", model.display()))?
         .to_path_buf();
     let binary = model.join("cameras.bin").is_file();
-    let (cameras, mut images) = if binary {
-        let (c, i) = (model.join("cameras.bin"), model.join("images.bin"));
-        (cameras_bin(&c, &read_file(&c)?)?, images_bin(&i, &read_file(&i)?)?)
-    } else {
-        let (c, i) = (model.join("cameras.txt"), model.join("images.txt"));
-        (cameras_text(&c, &read_text(&c)?)?, images_text(&i, &read_text(&i)?)?)
-    };
-    let images_file = model.join(if binary { "images.bin" } else { "images.txt" });
-    images.sort_by(|a, b| natural_cmp(&a.name, &b.name)); // COLMAP's order is arbitrary
-    let frames = images
-        .into_iter()
-        .map(|im| {
-            let cam = cameras.get(&im.camera_id).with_context(|| {
-                format!(
-                    "{}: image `{}` uses camera {}, which is not in cameras",
-                    images_file.display(),
-                    im.name,
-                    im.camera_id
-                )
-            })?;
-            let w2c = pose(&im).with_context(|| format!("{}: image `{}`", images_file.display(), im.name))?;
-            // the frame name is the image path inside images/ without its extension (keeps rig sub-folders apart)
-            let name = Path::new(&im.name).with_extension("").to_string_lossy().into_owned();
-            Ok(Frame {
-                name,
-                image: root.join("images").join(&im.name),
-                width: cam.width,
-                height: cam.height,
-                k: cam.k,
-                w2c,
-            })
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let ext = if binary { "bin" } else { "txt" };
+    let (c, i) = (model.join(format!("cameras.{ext}")), model.join(format!("images.{ext}")));
+    let frames = parse_model(&model, binary, &read_file(&c)?, &read_file(&i)?)?.frames(&root)?;
     Ok(Scene { name: file_name(&root), source: root, frames })
+}
+
+/// A parsed sparse model: cameras by id and images (no file is touched).
+pub struct Model {
+    cameras: HashMap<u32, Camera>,
+    images: Vec<Image>,
+    /// `images.bin` / `images.txt` in the model folder, for messages
+    images_file: PathBuf,
+}
+
+/// Parses the contents of `cameras.{bin,txt}` and `images.{bin,txt}` of the model folder `dir` (which only
+/// labels errors).
+pub fn parse_model(dir: &Path, binary: bool, cameras: &[u8], images: &[u8]) -> Result<Model> {
+    let ext = if binary { "bin" } else { "txt" };
+    let (c, i) = (dir.join(format!("cameras.{ext}")), dir.join(format!("images.{ext}")));
+    let (cameras, images) = if binary {
+        (cameras_bin(&c, cameras)?, images_bin(&i, images)?)
+    } else {
+        (cameras_text(&c, utf8(&c, cameras)?)?, images_text(&i, utf8(&i, images)?)?)
+    };
+    Ok(Model { cameras, images, images_file: i })
+}
+
+impl Model {
+    /// The frames (images under `root/images/`), sorted by image name.
+    pub fn frames(mut self, root: &Path) -> Result<Vec<Frame>> {
+        let images_file = &self.images_file;
+        self.images.sort_by(|a, b| natural_cmp(&a.name, &b.name)); // COLMAP's order is arbitrary
+        self.images
+            .into_iter()
+            .map(|im| {
+                let cam = self.cameras.get(&im.camera_id).with_context(|| {
+                    format!(
+                        "{}: image `{}` uses camera {}, which is not in cameras",
+                        images_file.display(),
+                        im.name,
+                        im.camera_id
+                    )
+                })?;
+                let w2c = pose(&im).with_context(|| format!("{}: image `{}`", images_file.display(), im.name))?;
+                // the frame name is the image path inside images/ without its extension (keeps rig sub-folders apart)
+                let name = Path::new(&im.name).with_extension("").to_string_lossy().into_owned();
+                Ok(Frame {
+                    name,
+                    image: root.join("images").join(&im.name),
+                    width: cam.width,
+                    height: cam.height,
+                    k: cam.k,
+                    w2c,
+                })
+            })
+            .collect()
+    }
 }
 
 fn pose(im: &Image) -> Result<Matrix4<f64>> {
@@ -148,8 +171,8 @@ fn read_file(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))
 }
 
-fn read_text(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))
+fn utf8<'a>(path: &Path, bytes: &'a [u8]) -> Result<&'a str> {
+    std::str::from_utf8(bytes).with_context(|| format!("{} is not UTF-8 text", path.display()))
 }
 
 // ---- text ----

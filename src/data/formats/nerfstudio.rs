@@ -43,30 +43,54 @@ struct FrameRecord {
     own: Intrinsics,
 }
 
+/// A parsed `transforms.json`, frames sorted by file name (no file is touched).
 #[derive(Deserialize)]
-struct Transforms {
+pub struct Transforms {
     frames: Vec<FrameRecord>,
     #[serde(flatten)]
     shared: Intrinsics,
+    /// labels errors
+    #[serde(skip)]
+    name: String,
 }
 
 /// Reads `path` (a `transforms.json`, or the folder holding one); frames sorted by file name.
 pub fn read(path: &Path) -> Result<Scene> {
     let file = if path.is_dir() { path.join("transforms.json") } else { path.to_path_buf() };
     let dir = file.parent().unwrap_or(Path::new(".")).to_path_buf();
-    let text = std::fs::read_to_string(&file).with_context(|| format!("cannot read {}", file.display()))?;
-    let mut t: Transforms =
-        serde_json::from_str(&text).with_context(|| format!("{} is not a valid transforms.json", file.display()))?;
-    t.frames.sort_by(|a, b| natural_cmp(&a.file_path, &b.file_path));
-    let frames = t
-        .frames
-        .iter()
-        .map(|f| frame(&dir, &t.shared, f).with_context(|| format!("{}: frame `{}`", file.display(), f.file_path)))
-        .collect::<Result<Vec<_>>>()?;
+    let bytes = std::fs::read(&file).with_context(|| format!("cannot read {}", file.display()))?;
+    let frames = parse(&bytes, &file.display().to_string())?.frames(|file_path| {
+        let image = locate(&dir, file_path)?;
+        let size = image_size(&image)?;
+        Ok((image, size))
+    })?;
     Ok(Scene { name: file_name(&dir), source: dir, frames })
 }
 
-fn frame(dir: &Path, shared: &Intrinsics, f: &FrameRecord) -> Result<Frame> {
+/// Parses a `transforms.json`'s bytes; `name` labels errors.
+pub fn parse(bytes: &[u8], name: &str) -> Result<Transforms> {
+    let mut t: Transforms =
+        serde_json::from_slice(bytes).with_context(|| format!("{name} is not a valid transforms.json"))?;
+    t.frames.sort_by(|a, b| natural_cmp(&a.file_path, &b.file_path));
+    t.name = name.to_string();
+    Ok(t)
+}
+
+impl Transforms {
+    /// The frames; `image_of(file_path)` finds each frame's image and its stored (width, height).
+    pub fn frames(&self, mut image_of: impl FnMut(&str) -> Result<(PathBuf, (usize, usize))>) -> Result<Vec<Frame>> {
+        self.frames
+            .iter()
+            .map(|f| {
+                image_of(&f.file_path)
+                    .and_then(|(image, size)| frame(&self.shared, f, image, size))
+                    .with_context(|| format!("{}: frame `{}`", self.name, f.file_path))
+            })
+            .collect()
+    }
+}
+
+fn frame(shared: &Intrinsics, f: &FrameRecord, image: PathBuf, (iw, ih): (usize, usize)) -> Result<Frame> {
     let (own, sh) = (&f.own, shared);
     let pick = |a: Option<f64>, b: Option<f64>| a.or(b);
     let model = f.own.camera_model.as_deref().or(shared.camera_model.as_deref()).unwrap_or("PINHOLE");
@@ -89,8 +113,6 @@ fn frame(dir: &Path, shared: &Intrinsics, f: &FrameRecord) -> Result<Frame> {
     let (mut fx, mut fy) = (need("fl_x", pick(own.fl_x, sh.fl_x))?, need("fl_y", pick(own.fl_y, sh.fl_y))?);
     let (mut cx, mut cy) = (need("cx", pick(own.cx, sh.cx))?, need("cy", pick(own.cy, sh.cy))?);
 
-    let image = locate(dir, &f.file_path)?;
-    let (iw, ih) = image_size(&image)?;
     let (w, h) = match (pick(own.w, sh.w), pick(own.h, sh.h)) {
         (Some(w), Some(h)) => {
             ensure!(w >= 1.0 && h >= 1.0 && w.fract() == 0.0 && h.fract() == 0.0, "bad image size w={w} h={h}");

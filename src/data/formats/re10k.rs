@@ -6,7 +6,7 @@
 
 use anyhow::{Context, Result};
 use nalgebra::Matrix4;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use super::{image_size, pinhole, ImageIndex};
 use crate::data::{Frame, Scene};
@@ -36,33 +36,37 @@ pub fn read(path: &Path) -> Result<Scene> {
 pub fn from_text(path: &Path, text: &str) -> Result<Scene> {
     let dir = path.with_extension("");
     let index = ImageIndex::of(&dir)?;
-    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty());
-    lines.next().with_context(|| format!("{}: empty camera file", path.display()))?; // the video URL
     let mut frames = Vec::new();
-    for (n, line) in lines {
-        let v: Vec<f64> = line
-            .split_whitespace()
-            .map(|t| t.parse::<f64>())
-            .collect::<Result<_, _>>()
-            .ok()
-            .filter(|v: &Vec<f64>| v.len() == FIELDS && v.iter().all(|x| x.is_finite()))
-            .with_context(|| {
-                format!("{}:{n}: expected {FIELDS} finite numbers (timestamp fx fy cx cy 0 0 w2c[12])", path.display())
-            })?;
-        let stamp = line.split_whitespace().next().unwrap_or_default();
-        let key: u64 = stamp
-            .parse()
-            .ok()
-            .with_context(|| format!("{}:{n}: timestamp `{stamp}` is not an integer", path.display()))?;
+    for rec in parse(text, &path.display().to_string())? {
+        let stamp = &rec.stamp;
         let image = index.find(stamp)?.with_context(|| {
             format!(
-                "{}:{n}: no image for timestamp {stamp} in {} (looked for {stamp}.png, .jpg, ...)",
+                "{}:{}: no image for timestamp {stamp} in {} (looked for {stamp}.png, .jpg, ...)",
                 path.display(),
+                rec.line,
                 dir.display()
             )
         })?;
-        let (w, h) = image_size(&image)?;
-        let (w_f, h_f) = (w as f64, h as f64);
+        let size = image_size(&image)?;
+        frames.push(rec.frame(image, size));
+    }
+    let name = dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    Ok(Scene { name, source: path.to_path_buf(), frames })
+}
+
+/// One frame line of a camera file.
+pub struct Record {
+    /// the timestamp as written (it names the image)
+    pub stamp: String,
+    /// 1-based line number, for messages
+    pub line: usize,
+    values: [f64; FIELDS],
+}
+
+impl Record {
+    /// The frame for its image of `(width, height)` pixels (the normalised intrinsics scaled to that size).
+    pub fn frame(&self, image: PathBuf, (w, h): (usize, usize)) -> Frame {
+        let (v, w_f, h_f) = (&self.values, w as f64, h as f64);
         let mut w2c = Matrix4::identity();
         for r in 0..3 {
             for c in 0..4 {
@@ -70,9 +74,29 @@ pub fn from_text(path: &Path, text: &str) -> Result<Scene> {
             }
         }
         let k = pinhole(v[1] * w_f, v[2] * h_f, v[3] * w_f, v[4] * h_f);
-        frames.push((key, Frame { name: stamp.to_string(), image, width: w, height: h, k, w2c }));
+        Frame { name: self.stamp.clone(), image, width: w, height: h, k, w2c }
     }
-    frames.sort_by_key(|f| f.0);
-    let name = dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    Ok(Scene { name, source: path.to_path_buf(), frames: frames.into_iter().map(|(_, f)| f).collect() })
+}
+
+/// The frame lines of a camera file's text, sorted by timestamp (no file is touched); `name` labels errors.
+pub fn parse(text: &str, name: &str) -> Result<Vec<Record>> {
+    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty());
+    lines.next().with_context(|| format!("{name}: empty camera file"))?; // the video URL
+    let mut records = Vec::new();
+    for (n, line) in lines {
+        let values: [f64; FIELDS] = line
+            .split_whitespace()
+            .map(|t| t.parse::<f64>())
+            .collect::<Result<Vec<_>, _>>()
+            .ok()
+            .filter(|v| v.iter().all(|x| x.is_finite()))
+            .and_then(|v| v.try_into().ok())
+            .with_context(|| format!("{name}:{n}: expected {FIELDS} finite numbers (timestamp fx fy cx cy 0 0 w2c[12])"))?;
+        let stamp = line.split_whitespace().next().unwrap_or_default();
+        let key: u64 =
+            stamp.parse().ok().with_context(|| format!("{name}:{n}: timestamp `{stamp}` is not an integer"))?;
+        records.push((key, Record { stamp: stamp.to_string(), line: n, values }));
+    }
+    records.sort_by_key(|r| r.0);
+    Ok(records.into_iter().map(|(_, r)| r).collect())
 }

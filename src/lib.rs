@@ -24,3 +24,4 @@ pub mod train;
 pub mod data;
 pub mod eval;
 pub mod view;
+pub mod readers;

@@ -481,9 +481,13 @@ struct ReconstructArgs {
     /// Solve the cameras from the predicted ray maps instead of the camera decoder.
     #[arg(long)]
     use_ray_pose: bool,
-    /// Comma list of npz, cameras, points, gs_ply.
+    /// Comma list of npz, cameras, points, gs_ply, colmap (OUT/colmap: images + sparse/0 binary model),
+    /// transforms (OUT/transforms: images + nerfstudio transforms.json + sparse_pc.ply).
     #[arg(long, default_value = "npz,cameras,points")]
     export: String,
+    /// With `--export colmap`, also write the model as text (cameras.txt, images.txt, points3D.txt).
+    #[arg(long)]
+    colmap_text: bool,
     /// Known cameras (a cameras.json for the input images) that condition the model.
     #[arg(long)]
     cameras: Option<PathBuf>,
@@ -511,6 +515,7 @@ fn set_threads(threads: Option<usize>) -> Result<()> {
 fn reconstruct(args: ReconstructArgs) -> Result<()> {
     set_threads(args.threads)?;
     let formats = export::parse_formats(&args.export)?;
+    anyhow::ensure!(!args.colmap_text || formats.contains(&ExportFormat::Colmap), "--colmap-text needs `colmap` in --export");
     let options = ReconstructOptions {
         process_res: args.process_res,
         method: args.process_res_method.parse()?,
@@ -533,7 +538,8 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
     };
     let run = engine.reconstruct_files(&paths, conditioning.as_ref(), &options)?;
     std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;
-    let written = run.export(&args.output, &formats, args.seed)?;
+    let export_opts = export::ExportOptions { seed: args.seed, colmap_text: args.colmap_text };
+    let written = run.export(&args.output, &formats, &export_opts)?;
     eprintln!("{}", run.summary());
     for w in written {
         println!("{}", w.display());

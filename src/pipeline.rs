@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::{Duration, Instant};
 
-use crate::export::{self, cameras::CameraFile, ExportFormat};
+use crate::export::{self, cameras::CameraFile, ExportFormat, ExportOptions};
 use crate::geometry::extrinsics::normalize_extrinsics;
 use crate::geometry::umeyama::align_to_input_extrinsics;
 use crate::model::net::{Da3Model, NetOptions};
@@ -249,8 +249,8 @@ fn from_rows3(k: &[[f64; 3]; 3]) -> Matrix3<f64> {
 impl Run {
     /// Writes the requested formats into `out_dir`; returns the written paths. Every payload is built
     /// before the first file is written, so an export that cannot be made leaves no output at all.
-    pub fn export(&self, out_dir: &Path, formats: &[ExportFormat], seed: u64) -> Result<Vec<PathBuf>> {
-        let pred = &self.prediction;
+    pub fn export(&self, out_dir: &Path, formats: &[ExportFormat], opts: &ExportOptions) -> Result<Vec<PathBuf>> {
+        let (pred, seed) = (&self.prediction, opts.seed);
         let mut payloads: Vec<(PathBuf, Vec<u8>)> = Vec::new();
         for f in formats {
             match f {
@@ -268,6 +268,14 @@ impl Run {
                     let splats = export::gaussians::to_splats(pred)?;
                     payloads.push((out_dir.join("gaussians.ply"), splat_wgpu::ply::to_ply_bytes(&splats)?));
                 }
+                ExportFormat::Colmap => {
+                    let files = export::posed_scene::colmap_files(pred, seed, opts.colmap_text)?;
+                    payloads.extend(files.into_iter().map(|(rel, b)| (out_dir.join(rel), b)));
+                }
+                ExportFormat::Transforms => {
+                    let files = export::posed_scene::transforms_files(pred, seed)?;
+                    payloads.extend(files.into_iter().map(|(rel, b)| (out_dir.join(rel), b)));
+                }
             }
         }
         let mut written = Vec::new();
@@ -277,6 +285,9 @@ impl Run {
             written.push(p);
         }
         for (path, bytes) in payloads {
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            }
             export::write_atomically(&path, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
             written.push(path);
         }

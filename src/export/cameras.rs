@@ -28,7 +28,10 @@ pub struct CameraFile {
 
 pub fn cameras_of(pred: &Prediction) -> Result<CameraFile> {
     let (Some(ext), Some(k)) = (&pred.extrinsics, &pred.intrinsics) else {
-        bail!("this model predicts no cameras (metric/mono models have no camera head); drop `cameras` from --export");
+        bail!(
+            "this model predicts no cameras (metric/mono models have no camera head); drop `cameras`, `colmap` and \
+             `transforms` from --export"
+        );
     };
     let cameras = pred
         .names

@@ -5,6 +5,7 @@ pub mod cameras;
 pub mod gaussians;
 pub mod npz;
 pub mod points;
+pub mod posed_scene;
 pub mod scene_files;
 
 use anyhow::{Context, Result};
@@ -34,6 +35,19 @@ pub enum ExportFormat {
     Cameras,
     Points,
     Gaussians,
+    /// `colmap/`: images + `sparse/0` for COLMAP-reading trainers
+    Colmap,
+    /// `transforms/`: images + nerfstudio `transforms.json` + init point cloud
+    Transforms,
+}
+
+/// Options of the exports beyond the format list.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ExportOptions {
+    /// seeds the point subsampling
+    pub seed: u64,
+    /// also write the COLMAP model as text (`cameras.txt`, ...) beside the binary files
+    pub colmap_text: bool,
 }
 
 impl std::str::FromStr for ExportFormat {
@@ -44,7 +58,9 @@ impl std::str::FromStr for ExportFormat {
             "cameras" => Self::Cameras,
             "points" => Self::Points,
             "gs_ply" | "gaussians" => Self::Gaussians,
-            other => anyhow::bail!("unknown export format `{other}` (npz | cameras | points | gs_ply)"),
+            "colmap" => Self::Colmap,
+            "transforms" => Self::Transforms,
+            other => anyhow::bail!("unknown export format `{other}` (npz | cameras | points | gs_ply | colmap | transforms)"),
         })
     }
 }

@@ -30,9 +30,18 @@ pub fn percentile(values: &[f32], q: f64) -> f64 {
     quantile(&v, q / 100.0).unwrap_or(f64::NAN)
 }
 
+/// The reference's adaptive threshold over all views' confidences: clamp(conf_thresh, p_lower, p_upper).
+pub fn conf_threshold(conf: &[f32], opts: &PointsOptions) -> f64 {
+    let lower = percentile(conf, opts.conf_percentile);
+    let upper = percentile(conf, opts.ensure_percentile);
+    opts.conf_thresh.max(lower).min(upper)
+}
+
 pub struct ColoredPoints {
     pub xyz: Vec<[f32; 3]>,
     pub rgb: Vec<[u8; 3]>,
+    /// where each point came from: (view, row * width + column), for exports that record observations
+    pub pixel: Vec<(usize, usize)>,
 }
 
 pub fn colored_points(pred: &Prediction, opts: &PointsOptions) -> Result<ColoredPoints> {
@@ -42,10 +51,8 @@ pub fn colored_points(pred: &Prediction, opts: &PointsOptions) -> Result<Colored
     let (h, w) = (pred.height, pred.width);
     let depth = pred.depth.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
     let conf = pred.conf.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
-    let lower = percentile(&conf, opts.conf_percentile);
-    let upper = percentile(&conf, opts.ensure_percentile);
-    let thr = opts.conf_thresh.max(lower).min(upper);
-    let mut out = ColoredPoints { xyz: Vec::new(), rgb: Vec::new() };
+    let thr = conf_threshold(&conf, opts);
+    let mut out = ColoredPoints { xyz: Vec::new(), rgb: Vec::new(), pixel: Vec::new() };
     for (i, image) in pred.images.iter().enumerate() {
         let d = &depth[i * h * w..(i + 1) * h * w];
         let c = &conf[i * h * w..(i + 1) * h * w];
@@ -54,6 +61,7 @@ pub fn colored_points(pred: &Prediction, opts: &PointsOptions) -> Result<Colored
             if dv.is_finite() && dv > 0.0 && cv as f64 >= thr && xyz.iter().all(|v| v.is_finite()) {
                 out.xyz.push(xyz);
                 out.rgb.push(image.as_raw()[3 * p..3 * p + 3].try_into().unwrap());
+                out.pixel.push((i, p));
             }
         }
     }
@@ -63,6 +71,7 @@ pub fn colored_points(pred: &Prediction, opts: &PointsOptions) -> Result<Colored
         keep.sort_unstable();
         out.xyz = keep.iter().map(|&k| out.xyz[k]).collect();
         out.rgb = keep.iter().map(|&k| out.rgb[k]).collect();
+        out.pixel = keep.iter().map(|&k| out.pixel[k]).collect();
     }
     Ok(out)
 }

@@ -1,17 +1,22 @@
-//! Posed-scene layouts other tools read: nerfstudio `transforms.json` (c2w in OpenGL axes, per-frame intrinsics) and
-//! COLMAP text (`cameras.txt` PINHOLE, `images.txt` qw qx qy qz tx ty tz of w2c, an empty `points3D.txt`).
-//! Cameras come in as this project's records (OpenCV axes, w2c).
+//! Posed-scene layouts other tools read: nerfstudio `transforms.json` (c2w in OpenGL axes, per-frame intrinsics,
+//! optionally `ply_file_path`) and COLMAP sparse models, text or binary (one PINHOLE camera per image, `qvec`/`tvec`
+//! of w2c, coloured points whose tracks name the pixel that observed them). Cameras come in as this project's
+//! records (OpenCV axes, w2c). The builders return file contents, so a caller can make every payload before it
+//! writes the first file.
 
 use std::fmt::Write as _;
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{ensure, Result};
 use nalgebra::{Matrix3, Matrix4};
 use serde_json::json;
 
 use super::cameras::CameraRecord;
 use super::write_atomically;
-use crate::geometry::{affine_inverse, mat_to_quat};
+use crate::geometry::{affine_inverse, colmap_qvec, cv_gl_flip};
+
+/// A named file's contents.
+pub type FileBytes = (&'static str, Vec<u8>);
 
 fn w2c_of(c: &CameraRecord) -> Matrix4<f64> {
     Matrix4::from_fn(|r, k| c.w2c[r][k])
@@ -19,12 +24,17 @@ fn w2c_of(c: &CameraRecord) -> Matrix4<f64> {
 
 /// `transforms.json` for frames stored at `file_path(camera)` (relative to the json). `scale` multiplies the
 /// declared image size and intrinsics (DL3DV declares full resolution while its `images_4/` frames are 4× smaller).
-pub fn write_transforms(path: &Path, cameras: &[CameraRecord], file_path: impl Fn(&CameraRecord) -> String, scale: f64) -> Result<()> {
-    let gl_from_cv = Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, -1.0, -1.0, 1.0));
+/// `ply_file_path` (relative to the json) names an initial point cloud, which nerfstudio's splatfacto reads.
+pub fn transforms_json(
+    cameras: &[CameraRecord],
+    file_path: impl Fn(&CameraRecord) -> String,
+    scale: f64,
+    ply_file_path: Option<&str>,
+) -> Result<Vec<u8>> {
     let frames: Vec<_> = cameras
         .iter()
         .map(|c| {
-            let c2w = affine_inverse(&w2c_of(c)) * gl_from_cv;
+            let c2w = affine_inverse(&w2c_of(c)) * cv_gl_flip();
             let rows: Vec<Vec<f64>> = (0..4).map(|r| (0..4).map(|k| c2w[(r, k)]).collect()).collect();
             json!({
                 "file_path": file_path(c),
@@ -34,24 +44,129 @@ pub fn write_transforms(path: &Path, cameras: &[CameraRecord], file_path: impl F
             })
         })
         .collect();
-    let doc = json!({ "camera_model": "PINHOLE", "frames": frames });
-    write_atomically(path, |tmp| Ok(std::fs::write(tmp, serde_json::to_string_pretty(&doc)?)?))
+    let mut doc = json!({ "camera_model": "PINHOLE", "frames": frames });
+    if let Some(ply) = ply_file_path {
+        doc["ply_file_path"] = json!(ply);
+    }
+    Ok(serde_json::to_vec_pretty(&doc)?)
 }
 
-/// COLMAP text model in `dir` (one PINHOLE camera per frame; image names `name(camera)`).
-pub fn write_colmap_text(dir: &Path, cameras: &[CameraRecord], name: impl Fn(&CameraRecord) -> String) -> Result<()> {
-    std::fs::create_dir_all(dir)?;
-    let mut cams = String::from("# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, fx, fy, cx, cy\n");
-    let mut imgs = String::from("# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME, then a line of POINTS2D\n");
-    for (i, c) in cameras.iter().enumerate() {
-        let id = i + 1;
-        writeln!(cams, "{id} PINHOLE {} {} {:.17} {:.17} {:.17} {:.17}", c.width, c.height, c.fx, c.fy, c.cx, c.cy)?;
+pub fn write_transforms(path: &Path, cameras: &[CameraRecord], file_path: impl Fn(&CameraRecord) -> String, scale: f64) -> Result<()> {
+    let bytes = transforms_json(cameras, file_path, scale, None)?;
+    write_atomically(path, |tmp| Ok(std::fs::write(tmp, &bytes)?))
+}
+
+/// A 3D point of a sparse model, observed by one image at pixel `uv` (COLMAP image coordinates).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparsePoint {
+    pub xyz: [f64; 3],
+    pub rgb: [u8; 3],
+    /// index into the model's cameras
+    pub image: usize,
+    pub uv: [f64; 2],
+}
+
+/// A COLMAP model: camera and image `i` both get id `i + 1`, point `j` gets id `j + 1`, and each point's track is
+/// its one observation (the image's 2D points list it, so both sides of the correspondence agree).
+pub struct SparseModel<'a> {
+    pub cameras: &'a [CameraRecord],
+    pub image_names: Vec<String>,
+    pub points: Vec<SparsePoint>,
+}
+
+impl SparseModel<'_> {
+    /// Per image, the points it observes in 2D-point order; and per point, its index in that list.
+    fn observations(&self) -> Result<(Vec<Vec<usize>>, Vec<usize>)> {
+        ensure!(self.image_names.len() == self.cameras.len(), "a sparse model needs one image name per camera");
+        let mut per_image = vec![Vec::new(); self.cameras.len()];
+        let mut slot = Vec::with_capacity(self.points.len());
+        for (j, p) in self.points.iter().enumerate() {
+            ensure!(p.image < per_image.len(), "point {j} is observed by image {}, which does not exist", p.image);
+            slot.push(per_image[p.image].len());
+            per_image[p.image].push(j);
+        }
+        Ok((per_image, slot))
+    }
+
+    fn qvec_tvec(c: &CameraRecord) -> ([f64; 4], [f64; 3]) {
         let m = w2c_of(c);
         let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-        let q = mat_to_quat(&r); // x y z w
-        writeln!(imgs, "{id} {:.17} {:.17} {:.17} {:.17} {:.17} {:.17} {:.17} {id} {}\n", q[3], q[0], q[1], q[2], m[(0, 3)], m[(1, 3)], m[(2, 3)], name(c))?;
+        (colmap_qvec(&r), [m[(0, 3)], m[(1, 3)], m[(2, 3)]])
     }
-    write_atomically(&dir.join("cameras.txt"), |tmp| Ok(std::fs::write(tmp, &cams)?))?;
-    write_atomically(&dir.join("images.txt"), |tmp| Ok(std::fs::write(tmp, &imgs)?))?;
-    write_atomically(&dir.join("points3D.txt"), |tmp| Ok(std::fs::write(tmp, "# 3D point list (empty)\n")?))
+
+    /// `cameras.txt`, `images.txt`, `points3D.txt` (numbers printed to round-trip exactly).
+    pub fn text(&self) -> Result<[FileBytes; 3]> {
+        let (per_image, slot) = self.observations()?;
+        let mut cams = String::from("# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, fx, fy, cx, cy\n");
+        let mut imgs = String::from(
+            "# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME, then POINTS2D as (X, Y, POINT3D_ID)\n",
+        );
+        for (i, c) in self.cameras.iter().enumerate() {
+            let id = i + 1;
+            writeln!(cams, "{id} PINHOLE {} {} {} {} {} {}", c.width, c.height, c.fx, c.fy, c.cx, c.cy)?;
+            let ([qw, qx, qy, qz], [tx, ty, tz]) = Self::qvec_tvec(c);
+            writeln!(imgs, "{id} {qw} {qx} {qy} {qz} {tx} {ty} {tz} {id} {}", self.image_names[i])?;
+            let obs: Vec<String> = per_image[i]
+                .iter()
+                .map(|&j| format!("{} {} {}", self.points[j].uv[0], self.points[j].uv[1], j + 1))
+                .collect();
+            writeln!(imgs, "{}", obs.join(" "))?;
+        }
+        let mut pts = String::from("# 3D point list: POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n");
+        for (j, p) in self.points.iter().enumerate() {
+            let ([x, y, z], [r, g, b]) = (p.xyz, p.rgb);
+            writeln!(pts, "{} {x} {y} {z} {r} {g} {b} 0 {} {}", j + 1, p.image + 1, slot[j])?;
+        }
+        Ok([("cameras.txt", cams.into_bytes()), ("images.txt", imgs.into_bytes()), ("points3D.txt", pts.into_bytes())])
+    }
+
+    /// `cameras.bin`, `images.bin`, `points3D.bin` in COLMAP's little-endian layout (what `read_write_model.py`,
+    /// pycolmap and the trainers' own parsers read).
+    pub fn binary(&self) -> Result<[FileBytes; 3]> {
+        const PINHOLE: i32 = 1;
+        let (per_image, slot) = self.observations()?;
+        let count = |n: usize| (n as u64).to_le_bytes();
+        let (mut cams, mut imgs, mut pts) = (count(self.cameras.len()).to_vec(), count(self.cameras.len()).to_vec(), count(self.points.len()).to_vec());
+        for (i, c) in self.cameras.iter().enumerate() {
+            let id = (i + 1) as u32;
+            cams.extend(id.to_le_bytes());
+            cams.extend(PINHOLE.to_le_bytes());
+            cams.extend((c.width as u64).to_le_bytes());
+            cams.extend((c.height as u64).to_le_bytes());
+            [c.fx, c.fy, c.cx, c.cy].iter().for_each(|v| cams.extend(v.to_le_bytes()));
+            let (q, t) = Self::qvec_tvec(c);
+            imgs.extend(id.to_le_bytes());
+            q.iter().chain(&t).for_each(|v| imgs.extend(v.to_le_bytes()));
+            imgs.extend(id.to_le_bytes()); // camera id
+            ensure!(!self.image_names[i].contains('\0'), "image name `{}` holds a NUL byte", self.image_names[i]);
+            imgs.extend(self.image_names[i].as_bytes());
+            imgs.push(0);
+            imgs.extend(count(per_image[i].len()));
+            for &j in &per_image[i] {
+                self.points[j].uv.iter().for_each(|v| imgs.extend(v.to_le_bytes()));
+                imgs.extend((j as u64 + 1).to_le_bytes());
+            }
+        }
+        for (j, p) in self.points.iter().enumerate() {
+            pts.extend((j as u64 + 1).to_le_bytes());
+            p.xyz.iter().for_each(|v| pts.extend(v.to_le_bytes()));
+            pts.extend(p.rgb);
+            pts.extend(0f64.to_le_bytes()); // reprojection error: the point lies on its pixel's ray by construction
+            pts.extend(1u64.to_le_bytes()); // track length
+            pts.extend((p.image as u32 + 1).to_le_bytes());
+            pts.extend((slot[j] as u32).to_le_bytes());
+        }
+        Ok([("cameras.bin", cams), ("images.bin", imgs), ("points3D.bin", pts)])
+    }
+}
+
+/// COLMAP text model in `dir` (one PINHOLE camera per frame; image names `name(camera)`; no points).
+pub fn write_colmap_text(dir: &Path, cameras: &[CameraRecord], name: impl Fn(&CameraRecord) -> String) -> Result<()> {
+    let model = SparseModel { cameras, image_names: cameras.iter().map(name).collect(), points: Vec::new() };
+    let files = model.text()?;
+    std::fs::create_dir_all(dir)?;
+    for (file, bytes) in files {
+        write_atomically(&dir.join(file), |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
+    }
+    Ok(())
 }

@@ -66,6 +66,18 @@ pub fn mat_to_quat(m: &Matrix3<f64>) -> [f64; 4] {
     }
 }
 
+/// COLMAP's `qvec` (w, x, y, z; scalar first, w >= 0) of a rotation matrix.
+pub fn colmap_qvec(r: &Matrix3<f64>) -> [f64; 4] {
+    let [x, y, z, w] = mat_to_quat(r);
+    [w, x, y, z]
+}
+
+/// diag(1, -1, -1, 1): flips a camera's y and z axes, OpenCV (x right, y down, z forward) <-> OpenGL/nerfstudio
+/// (x right, y up, z back). Its own inverse; right-multiply a camera-to-world matrix by it to switch conventions.
+pub fn cv_gl_flip() -> Matrix4<f64> {
+    Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, -1.0, -1.0, 1.0))
+}
+
 /// World-space Gaussian rotation as `GaussianAdapter` produces it (spec d.3 step 6).
 ///
 /// `raw` are the four raw quaternion channels of the GS head. They are normalised by

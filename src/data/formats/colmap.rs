@@ -1,7 +1,8 @@
 //! COLMAP sparse models, text (`cameras.txt`, `images.txt`) or binary (`cameras.bin`, `images.bin`; binary wins
 //! when both exist, as in COLMAP). Only undistorted cameras (PINHOLE, SIMPLE_PINHOLE) are accepted: we do not
 //! undistort. Images are `images/<NAME>` in the scene folder (`S/images/`, `S/sparse/0/`). COLMAP poses are
-//! already world-to-camera in OpenCV axes (quaternion `qw qx qy qz`, translation `t`).
+//! already world-to-camera in OpenCV axes (quaternion `qw qx qy qz`, translation `t`). [`read_points3d`] reads the
+//! model's 3D points (positions, colours, tracks).
 
 use anyhow::{bail, ensure, Context, Result};
 use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
@@ -108,6 +109,28 @@ pub fn read(path: &Path) -> Result<Scene> {
     Ok(Scene { name: file_name(&root), source: root, frames })
 }
 
+/// One `points3D` entry: position, colour and track (image id, 2D point index).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Point3D {
+    pub id: u64,
+    pub xyz: [f64; 3],
+    pub rgb: [u8; 3],
+    pub track: Vec<(u32, u32)>,
+}
+
+/// The model's `points3D.bin` (or `.txt`, binary winning as for the cameras) at `path` (see [`find_model`]).
+pub fn read_points3d(path: &Path) -> Result<Vec<Point3D>> {
+    let model = find_model(path)
+        .with_context(|| format!("{}: no COLMAP model (cameras.bin/.txt) here, in sparse/0 or in sparse/", path.display()))?;
+    if model.join("cameras.bin").is_file() {
+        let f = model.join("points3D.bin");
+        points_bin(&f, &read_file(&f)?)
+    } else {
+        let f = model.join("points3D.txt");
+        points_text(&f, &read_text(&f)?)
+    }
+}
+
 fn pose(im: &Image) -> Result<Matrix4<f64>> {
     let [w, x, y, z] = im.qvec;
     let q = Quaternion::new(w, x, y, z);
@@ -203,6 +226,28 @@ fn images_text(file: &Path, text: &str) -> Result<Vec<Image>> {
     Ok(images)
 }
 
+/// `POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)...`
+fn points_text(file: &Path, text: &str) -> Result<Vec<Point3D>> {
+    let mut points = Vec::new();
+    for (n, line) in data_lines(text) {
+        let mut t = line.split_whitespace();
+        let id = parse(file, n, "point id", t.next())?;
+        let mut xyz = [0.0; 3];
+        for (v, what) in xyz.iter_mut().zip(["X", "Y", "Z"]) {
+            *v = parse(file, n, what, t.next())?;
+        }
+        let mut rgb = [0u8; 3];
+        for (v, what) in rgb.iter_mut().zip(["R", "G", "B"]) {
+            *v = parse(file, n, what, t.next())?;
+        }
+        let _error: f64 = parse(file, n, "error", t.next())?;
+        let rest: Vec<u32> = t.map(|v| parse(file, n, "track entry", Some(v))).collect::<Result<_>>()?;
+        ensure!(rest.len() % 2 == 0, "{}:{n}: the track needs (IMAGE_ID, POINT2D_IDX) pairs", file.display());
+        points.push(Point3D { id, xyz, rgb, track: rest.chunks(2).map(|p| (p[0], p[1])).collect() });
+    }
+    Ok(points)
+}
+
 // ---- binary (little endian) ----
 
 /// A bounds-checked reader over a whole binary model file.
@@ -281,6 +326,24 @@ fn cameras_bin(file: &Path, data: &[u8]) -> Result<HashMap<u32, Camera>> {
         cameras.insert(id, camera(file, id, model, width, height, &params)?);
     }
     Ok(cameras)
+}
+
+/// `u64 count`, then per point `u64 id, f64 xyz[3], u8 rgb[3], f64 error, u64 track_length,
+/// (u32 image_id, u32 point2D_idx)[track_length]`.
+fn points_bin(file: &Path, data: &[u8]) -> Result<Vec<Point3D>> {
+    let mut b = Bin { file, data, pos: 0 };
+    let n = b.count("3D points", 8 + 3 * 8 + 3 + 8 + 8)?;
+    let mut points = Vec::with_capacity(n);
+    for _ in 0..n {
+        let id = b.u64()?;
+        let xyz = b.f64s::<3>()?;
+        let rgb: [u8; 3] = b.take(3)?.try_into().unwrap();
+        let _error = b.f64s::<1>()?;
+        let len = b.count("track elements", 8)?;
+        let track = (0..len).map(|_| Ok((b.u32()?, b.u32()?))).collect::<Result<_>>()?;
+        points.push(Point3D { id, xyz, rgb, track });
+    }
+    Ok(points)
 }
 
 /// `u64 count`, then per image `u32 id, f64 qvec[4], f64 tvec[3], u32 camera_id, name\0, u64 num_points2D,

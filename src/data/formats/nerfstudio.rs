@@ -108,7 +108,7 @@ fn frame(dir: &Path, shared: &Intrinsics, f: &FrameRecord) -> Result<Frame> {
     }
     let c2w_gl = matrix(&f.transform_matrix)?;
     // OpenGL -> OpenCV camera axes: flip the camera's y and z (columns of c2w)
-    let c2w = c2w_gl * Matrix4::from_diagonal(&[1.0, -1.0, -1.0, 1.0].into());
+    let c2w = c2w_gl * crate::geometry::cv_gl_flip();
     let mut w2c = c2w.try_inverse().context("transform_matrix is singular")?;
     w2c.set_row(3, &RowVector4::new(0.0, 0.0, 0.0, 1.0)); // exact again after the inverse's rounding
     let name = Path::new(&f.file_path).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();

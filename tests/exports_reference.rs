@@ -96,7 +96,8 @@ fn gaussians_match_the_reference_gs_ply() {
     let ref_quant = host(&r.get("gs_depth_quantile").unwrap());
     for (v, q) in ref_quant.iter().enumerate() {
         let ours = nodrift3r::geometry::quantile::quantile(&depth[v * h * w..(v + 1) * h * w], 0.9).unwrap();
-        assert_eq!(ours as f32, *q, "view {v}: 0.9 depth quantile");
+        // measured: view 1 differs by one f32 ulp (3.3080068 vs torch 3.3080065): the lerp is rounded differently
+        assert!((ours - q).abs() <= 2.0 * f32::EPSILON * q.abs(), "view {v}: 0.9 depth quantile {ours} vs {q}");
     }
     let kept: Vec<usize> = r.get("gs_kept").unwrap().to_vec1::<i64>().unwrap().into_iter().map(|i| i as usize).collect();
     assert_eq!(selected_indices(&depth, n, h, w, 0.9), kept, "kept Gaussians");

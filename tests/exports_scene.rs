@@ -204,7 +204,8 @@ fn pycolmap_and_plyfile_read_the_same_scene() {
     let total: u64 = images.iter().map(|im| im["num_points2D"].as_u64().unwrap()).sum();
     assert_eq!(total as usize, ply.len(), "one 2D observation per point");
     for (p, (xyz, rgb)) in points.iter().zip(&ply) {
-        assert!((0..3).all(|i| f(&p["xyz"][i]) == xyz[i] as f64 && p["rgb"][i].as_u64() == Some(rgb[i] as u64)), "{p} vs {xyz:?} {rgb:?}");
+        // serde_json parses floats to within an ulp, not exactly
+        assert!((0..3).all(|i| (f(&p["xyz"][i]) - xyz[i] as f64).abs() <= 1e-12 && p["rgb"][i].as_u64() == Some(rgb[i] as u64)), "{p} vs {xyz:?} {rgb:?}");
     }
     // pycolmap's own projection puts each point on the pixel that observed it (the pose convention is right)
     assert!(f(&col["colmap_max_reprojection_px"]) < 1e-3, "reprojection {}", col["colmap_max_reprojection_px"]);
@@ -230,7 +231,7 @@ fn pycolmap_and_plyfile_read_the_same_scene() {
     assert_eq!(cloud["properties"], serde_json::json!(["x", "y", "z", "red", "green", "blue"]));
     assert_eq!(cloud["xyz"].as_array().unwrap().len(), ply.len());
     let first = &ply[0];
-    assert!((0..3).all(|i| f(&cloud["xyz"][0][i]) == first.0[i] as f64 && cloud["rgb"][0][i].as_u64() == Some(first.1[i] as u64)));
+    assert!((0..3).all(|i| (f(&cloud["xyz"][0][i]) - first.0[i] as f64).abs() <= 1e-12 && cloud["rgb"][0][i].as_u64() == Some(first.1[i] as u64)));
 }
 
 #[test]

@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
 
-use nodrift3r::export;
+use nodrift3r::export::{self, ExportFormat};
 use nodrift3r::inputs::{video::Sampling, InputOptions};
 use nodrift3r::pipeline::{ComputeDevice, Engine, ReconstructOptions};
 use nodrift3r::weights::DEFAULT_MODEL;
@@ -517,9 +517,13 @@ struct ReconstructArgs {
     #[arg(long)]
     use_ray_pose: bool,
     /// Comma list of what to write (npz: results.npz, cameras: cameras.json, points: points.ply, gs_ply:
-    /// gaussians.ply, glb: scene.glb, spz: gaussians.spz, splat: gaussians.splat).
+    /// gaussians.ply, glb: scene.glb, spz: gaussians.spz, splat: gaussians.splat, colmap: OUT/colmap with images +
+    /// sparse/0 binary model, transforms: OUT/transforms with images + nerfstudio transforms.json + sparse_pc.ply).
     #[arg(long, default_value = "npz,cameras,points")]
     export: String,
+    /// With `--export colmap`, also write the model as text (cameras.txt, images.txt, points3D.txt).
+    #[arg(long)]
+    colmap_text: bool,
     /// Known cameras (a cameras.json for the input images) that condition the model.
     #[arg(long)]
     cameras: Option<PathBuf>,
@@ -571,6 +575,7 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
     set_threads(args.threads)?;
     set_precision(&args.dtype)?;
     let formats = export::parse_formats(&args.export)?;
+    anyhow::ensure!(!args.colmap_text || formats.contains(&ExportFormat::Colmap), "--colmap-text needs `colmap` in --export");
     let options = ReconstructOptions {
         process_res: args.process_res,
         method: args.process_res_method.parse()?,
@@ -600,7 +605,8 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
     let known = conditioning.as_ref().or(views.cameras.as_ref());
     let run = engine.reconstruct_views(&views.paths, &views.names, known, &options)?;
     std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;
-    let written = run.export(&args.output, &formats, args.seed)?;
+    let export_opts = export::ExportOptions { seed: args.seed, colmap_text: args.colmap_text };
+    let written = run.export(&args.output, &formats, &export_opts)?;
     eprintln!("{}", run.summary());
     for w in written {
         println!("{}", w.display());

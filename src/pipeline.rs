@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::{Duration, Instant};
 
-use crate::export::{self, cameras::CameraFile, ExportFormat};
+use crate::export::{self, cameras::CameraFile, ExportFormat, ExportOptions};
 use crate::geometry::extrinsics::normalize_extrinsics;
 use crate::geometry::umeyama::align_to_input_extrinsics;
 use crate::model::net::{Da3Model, NetOptions};
@@ -259,8 +259,8 @@ fn from_rows3(k: &[[f64; 3]; 3]) -> Matrix3<f64> {
 impl Run {
     /// Writes the requested formats into `out_dir`; returns the written paths. Every payload is built
     /// before the first file is written, so an export that cannot be made leaves no output at all.
-    pub fn export(&self, out_dir: &Path, formats: &[ExportFormat], seed: u64) -> Result<Vec<PathBuf>> {
-        let pred = &self.prediction;
+    pub fn export(&self, out_dir: &Path, formats: &[ExportFormat], opts: &ExportOptions) -> Result<Vec<PathBuf>> {
+        let (pred, seed) = (&self.prediction, opts.seed);
         // shared by points.ply and scene.glb, and by the three Gaussian formats
         let points = match formats.iter().any(|f| matches!(f, ExportFormat::Points | ExportFormat::Glb)) {
             true => Some(export::points::colored_points(pred, &export::points::PointsOptions { seed, ..Default::default() })?),
@@ -281,6 +281,14 @@ impl Run {
                 ExportFormat::Gaussians => ("gaussians.ply", splat_wgpu::ply::to_ply_bytes(splats.unwrap())?),
                 ExportFormat::Spz => ("gaussians.spz", export::spz::to_spz_bytes(splats.unwrap())?),
                 ExportFormat::Splat => ("gaussians.splat", export::splat::to_splat_bytes(splats.unwrap())?),
+                ExportFormat::Colmap | ExportFormat::Transforms => {
+                    let files = match f {
+                        ExportFormat::Colmap => export::posed_scene::colmap_files(pred, seed, opts.colmap_text)?,
+                        _ => export::posed_scene::transforms_files(pred, seed)?,
+                    };
+                    payloads.extend(files.into_iter().map(|(rel, b)| (out_dir.join(rel), b)));
+                    continue;
+                }
             };
             payloads.push((out_dir.join(name), bytes));
         }
@@ -291,6 +299,9 @@ impl Run {
             written.push(p);
         }
         for (path, bytes) in payloads {
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            }
             export::write_atomically(&path, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
             written.push(path);
         }

@@ -28,7 +28,7 @@ fn exported() -> &'static (Prediction, PathBuf) {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let formats = parse_formats("points,gs_ply,glb,spz,splat").unwrap();
-        let written = run.export(&dir, &formats, 0).unwrap();
+        let written = run.export(&dir, &formats, &nodrift3r::export::ExportOptions::default()).unwrap();
         assert_eq!(written.len(), 5, "{written:?}");
         (run.prediction, dir)
     })

@@ -6,6 +6,7 @@ pub mod gaussians;
 pub mod glb;
 pub mod npz;
 pub mod points;
+pub mod posed_scene;
 pub mod scene_files;
 pub mod splat;
 pub mod spz;
@@ -43,10 +44,23 @@ pub enum ExportFormat {
     Spz,
     /// antimatter15's 32-byte Gaussians
     Splat,
+    /// `colmap/`: images + `sparse/0` for COLMAP-reading trainers
+    Colmap,
+    /// `transforms/`: images + nerfstudio `transforms.json` + init point cloud
+    Transforms,
 }
 
 /// What `--export` takes (its help and its error message).
-pub const FORMAT_NAMES: &str = "npz | cameras | points | gs_ply | glb | spz | splat";
+pub const FORMAT_NAMES: &str = "npz | cameras | points | gs_ply | glb | spz | splat | colmap | transforms";
+
+/// Options of the exports beyond the format list.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ExportOptions {
+    /// seeds the point subsampling
+    pub seed: u64,
+    /// also write the COLMAP model as text (`cameras.txt`, ...) beside the binary files
+    pub colmap_text: bool,
+}
 
 impl ExportFormat {
     /// Formats made from the Gaussian head's output (the network must be asked for it).
@@ -66,6 +80,8 @@ impl std::str::FromStr for ExportFormat {
             "glb" => Self::Glb,
             "spz" => Self::Spz,
             "splat" => Self::Splat,
+            "colmap" => Self::Colmap,
+            "transforms" => Self::Transforms,
             other => anyhow::bail!("unknown export format `{other}` ({FORMAT_NAMES})"),
         })
     }

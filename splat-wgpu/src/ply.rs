@@ -417,7 +417,8 @@ mod tests {
     fn errors_name_the_problem() {
         let mut bytes = to_ply_bytes(&sample(1)).unwrap();
         let e = parse_ply(&bytes[..bytes.len() - 7], "cut.ply").unwrap_err().to_string();
-        assert!(e.contains("byte offset") && e.contains("cut.ply") && e.contains("rot_"), "{e}");
+        // a cut file is refused before any row is read: its rows cannot fit the bytes left
+        assert!(e.contains("cut.ply") && e.contains("claims 3 rows") && e.contains("305 bytes"), "{e}");
         let text = String::from_utf8_lossy(&bytes).replacen("property float opacity", "property float opacityX", 1);
         let e = parse_ply(text.as_bytes(), "o.ply").unwrap_err().to_string();
         assert!(e.contains("`opacity` is missing"), "{e}");

@@ -136,6 +136,9 @@ fn rate(r: &str) -> Option<f64> {
     (v.is_finite() && v > 0.0).then_some(v)
 }
 
+/// More frames than any reconstruction takes (a video claiming more is refused before anything is allocated).
+const MAX_SAMPLED_FRAMES: usize = 100_000;
+
 /// The frames to take: indices `round(k * step)` for `k` in `0..count`, `step >= 1`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Plan {
@@ -147,7 +150,7 @@ impl Plan {
     pub fn new(info: &ProbeInfo, sampling: Sampling) -> Result<Self> {
         ensure!(info.frames > 0, "the video has no frames");
         let last = (info.frames - 1) as f64;
-        match sampling {
+        let plan: Result<Self> = match sampling {
             Sampling::MaxFrames(n) => {
                 ensure!(n >= 1, "--max-frames must be at least 1");
                 if n >= info.frames {
@@ -161,10 +164,26 @@ impl Plan {
             Sampling::Fps(f) => {
                 ensure!(f.is_finite() && f > 0.0, "--fps must be a positive number, got {f}");
                 let step = (info.fps / f).max(1.0); // faster than the video: every frame
-                let count = (0..).take_while(|&k| index(step, k) < info.frames).count();
+                // the largest count with index(count - 1) < frames, from the closed form and a bounded correction
+                let mut count = (last / step).floor() as usize + 1;
+                while index(step, count) < info.frames {
+                    count += 1;
+                }
+                while count > 1 && index(step, count - 1) >= info.frames {
+                    count -= 1;
+                }
                 Ok(Self { step, count })
             }
-        }
+        };
+        let plan = plan?;
+        // a frame count read from the file is not trusted with an allocation: one index per sampled frame
+        ensure!(
+            plan.count <= MAX_SAMPLED_FRAMES,
+            "the video would give {} frames (it claims {}); choose fewer with --max-frames or --fps",
+            plan.count,
+            info.frames
+        );
+        Ok(plan)
     }
 
     pub fn indices(&self) -> Vec<usize> {
@@ -285,6 +304,15 @@ pub fn extract(video: &Path, sampling: Sampling) -> Result<Frames> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_absurd_frame_count_is_refused_without_allocating() {
+        for sampling in [Sampling::Fps(1e-9), Sampling::Fps(30.0), Sampling::MaxFrames(usize::MAX)] {
+            let err = Plan::new(&info(1 << 60, 30.0), sampling).unwrap_err();
+            assert!(err.to_string().contains("choose fewer"), "{err}");
+        }
+        assert_eq!(Plan::new(&info(1 << 60, 30.0), Sampling::MaxFrames(8)).unwrap().count, 8);
+    }
 
     fn info(frames: usize, fps: f64) -> ProbeInfo {
         ProbeInfo { width: 64, height: 48, rotation: 0, fps, frames }

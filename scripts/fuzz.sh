@@ -19,7 +19,7 @@ MINUTES=${1:-10}
 shift || true
 TARGETS=("$@")
 if [ ${#TARGETS[@]} -eq 0 ]; then
-  TARGETS=(ply cameras_json config_json safetensors colmap_txt colmap_bin transforms_json re10k)
+  TARGETS=(ply cameras_json config_json safetensors colmap_txt colmap_bin transforms_json re10k probe)
 fi
 OUT=${FUZZ_OUT:-$ROOT/fuzz/out}
 MEM=${FUZZ_MEM_MB:-1024}

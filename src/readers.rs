@@ -18,7 +18,7 @@ use crate::weights::StrictSafetensors;
 
 /// The target names (also the folder names of `fuzz/corpus/` and `fixtures/fuzz/`).
 pub const TARGETS: &[&str] =
-    &["ply", "cameras_json", "config_json", "safetensors", "colmap_txt", "colmap_bin", "transforms_json", "re10k"];
+    &["ply", "cameras_json", "config_json", "safetensors", "colmap_txt", "colmap_bin", "transforms_json", "re10k", "probe"];
 
 /// A COLMAP target's input holds `cameras` SEPARATOR `images` (without the separator: cameras only).
 pub const COLMAP_SEPARATOR: &[u8] = b"\n%%images%%\n";
@@ -42,6 +42,17 @@ pub fn read(target: &str, data: &[u8]) -> Result<()> {
             let text = std::str::from_utf8(data)?;
             re10k::is_re10k(text);
             re10k::parse(text, "scene.txt")?.iter().for_each(|r| drop(r.frame(PathBuf::from(&r.stamp), IMAGE_SIZE)));
+            Ok(())
+        }
+        // ffprobe's JSON about a video, then the frame plans a reconstruction makes from it
+        "probe" => {
+            use crate::inputs::video::{parse_probe, Plan, Sampling};
+            let info = parse_probe(std::str::from_utf8(data)?)?;
+            for sampling in [Sampling::Fps(1.0), Sampling::MaxFrames(32), Sampling::MaxFrames(usize::MAX)] {
+                if let Ok(plan) = Plan::new(&info, sampling) {
+                    drop(plan.indices());
+                }
+            }
             Ok(())
         }
         other => bail!("unknown fuzz target `{other}` (one of {})", TARGETS.join(", ")),

@@ -6,6 +6,7 @@ pub mod raster;
 use crate::real::Real;
 use crate::types::{CameraOf, GaussiansOf, GradientsOf, OutputGradsOf, RenderOptions, RenderOutputOf};
 use anyhow::Result;
+use rayon::prelude::*;
 use project::{CamConsts, CamGrad, Projected, ProjectedGrad};
 
 /// Projects every Gaussian (culled ones have `valid == false`).
@@ -14,7 +15,7 @@ pub fn project_all<T: Real>(g: &GaussiansOf<T>, cam: &CameraOf<T>, o: &RenderOpt
     cam.validate()?;
     o.validate()?;
     let c = CamConsts::new(cam, o);
-    Ok((0..g.len()).map(|i| project::project(g, i, &c, o)).collect())
+    Ok((0..g.len()).into_par_iter().with_min_len(raster::GAUSSIANS_PER_TASK).map(|i| project::project(g, i, &c, o)).collect())
 }
 
 pub fn render<T: Real>(g: &GaussiansOf<T>, cam: &CameraOf<T>, o: &RenderOptions) -> Result<RenderOutputOf<T>> {
@@ -54,25 +55,37 @@ pub fn backward<T: Real>(
     let c = CamConsts::new(cam, o);
     let k = g.num_sh();
     let mut grads = GradientsOf::zeros(g.len(), k);
+    // Fixed chunks of Gaussians, each with its own camera accumulator, summed in chunk order: the camera
+    // gradient does not depend on the number of threads.
+    let n = raster::GAUSSIANS_PER_TASK;
+    let chunk_grads: Vec<CamGrad<T>> = grads
+        .means
+        .par_chunks_mut(n)
+        .zip(grads.quats_wxyz.par_chunks_mut(n))
+        .zip(grads.scales.par_chunks_mut(n))
+        .zip(grads.opacities.par_chunks_mut(n))
+        .zip(grads.sh.par_chunks_mut(n * k))
+        .enumerate()
+        .map(|(ci, ((((means, quats), scales), opacities), sh))| {
+            let mut cg = CamGrad { w: [[T::zero(); 3]; 3], t: [T::zero(); 3] };
+            for l in 0..means.len() {
+                let i = ci * n + l;
+                if !proj[i].valid {
+                    continue;
+                }
+                project::project_vjp(g, i, &c, o, &gp[i], &mut means[l], &mut quats[l], &mut scales[l], &mut opacities[l], &mut sh[l * k..(l + 1) * k], &mut cg);
+            }
+            cg
+        })
+        .collect();
     let mut cg = CamGrad { w: [[T::zero(); 3]; 3], t: [T::zero(); 3] };
-    for i in 0..g.len() {
-        if !proj[i].valid {
-            continue;
+    for part in &chunk_grads {
+        for a in 0..3 {
+            for b in 0..3 {
+                cg.w[a][b] += part.w[a][b];
+            }
+            cg.t[a] += part.t[a];
         }
-        let (sh_lo, sh_hi) = (i * k, (i + 1) * k);
-        project::project_vjp(
-            g,
-            i,
-            &c,
-            o,
-            &gp[i],
-            &mut grads.means[i],
-            &mut grads.quats_wxyz[i],
-            &mut grads.scales[i],
-            &mut grads.opacities[i],
-            &mut grads.sh[sh_lo..sh_hi],
-            &mut cg,
-        );
     }
     for a in 0..3 {
         for b in 0..3 {

@@ -31,6 +31,20 @@ pub struct ProjectedGrad<T> {
     pub depth: T,
 }
 
+impl<T: Real> ProjectedGrad<T> {
+    pub fn add(&mut self, o: &Self) {
+        for a in 0..2 {
+            self.xy[a] += o.xy[a];
+        }
+        for a in 0..3 {
+            self.conic[a] += o.conic[a];
+            self.color[a] += o.color[a];
+        }
+        self.opacity += o.opacity;
+        self.depth += o.depth;
+    }
+}
+
 /// Camera-derived constants shared by all Gaussians.
 pub struct CamConsts<T> {
     pub w: M3<T>,

@@ -167,13 +167,16 @@ def render(sc, grad=False, go=None):
 
 
 def best_median(f, reps):
-    ts = []
+    """Best and median wall seconds, median CPU seconds (all threads: on a contended machine wall time
+    mostly measures the other jobs)."""
+    ts, cs = [], []
     for _ in range(reps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         f()
         ts.append(time.perf_counter() - t)
-    ts.sort()
-    return ts[0], ts[len(ts) // 2]
+        cs.append(time.process_time() - c)
+    ts.sort(), cs.sort()
+    return ts[0], ts[len(ts) // 2], cs[len(cs) // 2]
 
 
 def main():
@@ -189,9 +192,9 @@ def main():
           f"{len(sc['means'])} Gaussians, {sc['W']}x{sc['H']}, {nisect} tile intersections")
     f = best_median(lambda: render(sc), a.repeats)
     fb = best_median(lambda: render(sc, True, go), a.repeats)
-    print("| stage | best s | median s |\n|---|---|---|")
-    print(f"| forward | {f[0]:.4f} | {f[1]:.4f} |")
-    print(f"| forward+backward | {fb[0]:.4f} | {fb[1]:.4f} |")
+    print("| stage | best s | median s | median CPU s (all threads) |\n|---|---|---|---|")
+    print(f"| forward | {f[0]:.4f} | {f[1]:.4f} | {f[2]:.2f} |")
+    print(f"| forward+backward | {fb[0]:.4f} | {fb[1]:.4f} | {fb[2]:.2f} |")
 
 
 if __name__ == "__main__":

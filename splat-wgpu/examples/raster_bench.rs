@@ -14,17 +14,30 @@ fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
     args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(default)
 }
 
-/// Best and median of `reps` timings of `f`, in seconds.
-fn time<R>(reps: usize, mut f: impl FnMut() -> R) -> (f64, f64) {
-    let mut ts: Vec<f64> = (0..reps)
+/// CPU seconds (user + system, all threads) this process has used, from /proc (Linux; 0 elsewhere): on a
+/// contended machine wall time mostly measures the other jobs, CPU time does not.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesised command name: utime and stime are the 12th and 13th, in 1/100 s.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let field = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (field(11) + field(12)) / 100.0
+}
+
+/// Best and median wall seconds and the median CPU seconds of `reps` runs of `f`.
+fn time<R>(reps: usize, mut f: impl FnMut() -> R) -> (f64, f64, f64) {
+    let mut ts: Vec<(f64, f64)> = (0..reps)
         .map(|_| {
-            let t = Instant::now();
+            let (t, c) = (Instant::now(), cpu_seconds());
             std::hint::black_box(f());
-            t.elapsed().as_secs_f64()
+            (t.elapsed().as_secs_f64(), cpu_seconds() - c)
         })
         .collect();
-    ts.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    (ts[0], ts[ts.len() / 2])
+    let mut cpu: Vec<f64> = ts.iter().map(|t| t.1).collect();
+    cpu.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    ts.sort_by(|a, b| a.0.partial_cmp(&b.0).unwrap());
+    (ts[0].0, ts[ts.len() / 2].0, cpu[cpu.len() / 2])
 }
 
 fn bits<T: Real>(v: &[T]) -> Vec<u64> {
@@ -70,9 +83,9 @@ fn run<T: Real>(g: &GaussiansOf<T>, cam: &CameraOf<T>, target: &[[f32; 3]], thre
         let (_, state) = cpu::render_keep(g, cam, &o)?;
         let bw = time(reps, || cpu::backward(g, cam, &o, &state, &go).unwrap());
         let fb = time(reps, || cpu::render_backward(g, cam, &o, &go).unwrap());
-        println!("| stage | best s | median s |\n|---|---|---|");
-        for (name, (best, med)) in [("project", p), ("bin + depth sort", b), ("composite", c), ("forward", f), ("backward (kept state)", bw), ("forward+backward", fb)] {
-            println!("| {name} | {best:.4} | {med:.4} |");
+        println!("| stage | best s | median s | median CPU s (all threads) |\n|---|---|---|---|");
+        for (name, (best, med, cpu)) in [("project", p), ("bin + depth sort", b), ("composite", c), ("forward", f), ("backward (kept state)", bw), ("forward+backward", fb)] {
+            println!("| {name} | {best:.4} | {med:.4} | {cpu:.2} |");
         }
         let (o2, g2) = cpu::render_backward(g, cam, &o, &go)?;
         let same = fingerprint(&serial.0, &serial.1) == fingerprint(&o2, &g2);

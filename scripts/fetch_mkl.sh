@@ -11,7 +11,7 @@
 #
 # Why a layout of our own: candle's `mkl` feature links through the intel-mkl-src crate, which looks under
 # $MKLROOT for mkl.h and the static lp64 + Intel-OpenMP libraries, but would take OpenMP's shared library when
-# both are present (leaving a binary that needs LD_LIBRARY_PATH). OUTDIR/root/ holds links to exactly the four
+# both are present (leaving a binary that needs LD_LIBRARY_PATH). OUTDIR/mklroot/ holds links to exactly the four
 # static archives and the header, so the binary has no runtime dependency on the wheels.
 set -euo pipefail
 
@@ -31,29 +31,29 @@ version=2026.2.0
 libs="libmkl_intel_lp64.a libmkl_intel_thread.a libmkl_core.a libiomp5.a"
 
 have() {
-  [[ -e "$out/root/include/mkl.h" ]] || return 1
-  for l in $libs; do [[ -e "$out/root/lib/$l" ]] || return 1; done
+  [[ -e "$out/mklroot/include/mkl.h" ]] || return 1
+  for l in $libs; do [[ -e "$out/mklroot/lib/$l" ]] || return 1; done
 }
 
 if ! have || [[ -n "${FORCE:-}" ]]; then
   rm -rf "$out"
-  mkdir -p "$out/root/include" "$out/root/lib"
+  mkdir -p "$out/mklroot/include" "$out/mklroot/lib"
   python3 -m venv "$out/wheels" >&2
   "$out/wheels/bin/python" -m pip install -q --disable-pip-version-check \
     "mkl-static==$version" "mkl-include==$version" "intel-openmp==$version" >&2
   # the wheels put their files under the venv's include/ and lib/
-  ln -s "$out/wheels/include/mkl.h" "$out/root/include/mkl.h"
+  ln -s "$out/wheels/include/mkl.h" "$out/mklroot/include/mkl.h"
   for l in $libs; do
     [[ -e "$out/wheels/lib/$l" ]] || { echo "fetch_mkl.sh: $l missing from the MKL wheels" >&2; exit 1; }
-    ln -s "$out/wheels/lib/$l" "$out/root/lib/$l"
+    ln -s "$out/wheels/lib/$l" "$out/mklroot/lib/$l"
   done
-  echo "MKL $version in $out/root" >&2
+  echo "MKL $version in $out/mklroot" >&2
 else
-  [[ -n "$print_root" ]] || echo "MKL already in $out/root" >&2
+  [[ -n "$print_root" ]] || echo "MKL already in $out/mklroot" >&2
 fi
 
 if [[ -n "$print_root" ]]; then
-  echo "$out/root"
+  echo "$out/mklroot"
 else
-  echo "build with: MKLROOT=$out/root cargo build --release --features mkl" >&2
+  echo "build with: MKLROOT=$out/mklroot cargo build --release --features mkl" >&2
 fi

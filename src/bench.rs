@@ -41,8 +41,11 @@ pub fn peak_rss_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
-pub fn run(preset_name: &str, views: &[usize], resolution: usize, repeats: usize) -> Result<Vec<BenchRow>> {
-    let device = Device::Cpu;
+/// Times `preset_name` on `device`. On CUDA every stage waits for its kernels, the first run of each
+/// configuration also pays for loading the kernels (the best of `repeats` is reported), and the peak RSS is the
+/// host's, not the GPU's memory.
+pub fn run(preset_name: &str, views: &[usize], resolution: usize, repeats: usize, device: &Device) -> Result<Vec<BenchRow>> {
+    let device = device.clone();
     let cfg = preset(preset_name)?;
     let t = Instant::now();
     let model = Da3Model::new(RandomWeights::new(0, 0.02).var_builder(&device), &cfg)
@@ -57,6 +60,7 @@ pub fn run(preset_name: &str, views: &[usize], resolution: usize, repeats: usize
         for _ in 0..repeats.max(1) {
             let t = Instant::now();
             let out = model.forward(&images, None, &NetOptions::default(), None)?;
+            device.synchronize()?;
             let total = t.elapsed();
             if best.as_ref().map(|b| total < b.0).unwrap_or(true) {
                 best = Some((total, out.timings));

@@ -420,6 +420,12 @@ struct BenchArgs {
     repeats: usize,
     #[arg(long)]
     threads: Option<usize>,
+    /// `cpu`, or `cuda[:N]` when built with `--features cuda` (inference timing only).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// With a CUDA device: let f32 matmuls use TF32 tensor cores (candle's default, as torch's, is full f32).
+    #[arg(long)]
+    tf32: bool,
     /// Time one RGC training step (forward, render, losses, backward) instead of inference.
     #[arg(long)]
     train: bool,
@@ -440,6 +446,9 @@ fn bench(args: BenchArgs) -> Result<()> {
     set_threads(args.threads)?;
     let views = parse_view_counts(&args.views)?;
     anyhow::ensure!(views.iter().all(|&v| v > 0), "--views must be positive");
+    let device: ComputeDevice = args.device.parse()?;
+    anyhow::ensure!(device == ComputeDevice::Cpu || !args.train, "--train runs on the CPU (--gpu renders with wgpu)");
+    anyhow::ensure!(!args.tf32 || device != ComputeDevice::Cpu, "--tf32 is for a CUDA device");
     if let Some(dir) = &args.write_model {
         let n = nodrift3r::bench::write_random_model(&args.preset, dir, 0)?;
         eprintln!("wrote {} with {n} random parameters", args.preset);
@@ -452,7 +461,9 @@ fn bench(args: BenchArgs) -> Result<()> {
         }
         return Ok(());
     }
-    for row in nodrift3r::bench::run(&args.preset, &views, args.res, args.repeats)? {
+    candle_core::cuda::set_gemm_reduced_precision_f32(args.tf32);
+    let device = device.candle()?;
+    for row in nodrift3r::bench::run(&args.preset, &views, args.res, args.repeats, &device)? {
         println!("{}", nodrift3r::bench::format_row(&args.preset, &row));
     }
     Ok(())

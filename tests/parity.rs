@@ -6,6 +6,9 @@
 //! stages <= 1e-6, final outputs and cameras <= 4.3e-6 (exp activations and pose decoding amplify the last-ulp
 //! differences of matmul accumulation order). The bounds below are 10x tighter than the 1e-4 for
 //! features and leave ~7x headroom over what we measure.
+//!
+//! `NODRIFT3R_TEST_DEVICE=cuda` runs the networks on a GPU (a `--features cuda` build; `common::test_device`),
+//! with every bound 10x wider there (`common::device_tol`; TF32 off). Host-side geometry stays on the CPU.
 
 mod common;
 
@@ -20,18 +23,22 @@ use nodrift3r::geometry::umeyama::align_to_input_extrinsics;
 use nodrift3r::model::Trace as OurTrace;
 use nalgebra::{Matrix3, Matrix3x4, Matrix4};
 
-const FEATURE_TOL: f32 = 1e-5;
-const OUTPUT_TOL: f32 = 3e-5;
+fn feature_tol() -> f32 {
+    common::device_tol(1e-5)
+}
+fn output_tol() -> f32 {
+    common::device_tol(3e-5)
+}
 
 fn load(variant: &str) -> (Da3Model, Trace) {
     let dir = common::fixture_dir(&format!("da3/{variant}"));
-    let model = Da3Model::load(dir.to_str().unwrap(), &Device::Cpu).unwrap_or_else(|e| panic!("{variant}: {e:#}"));
+    let model = Da3Model::load(dir.to_str().unwrap(), &common::test_device()).unwrap_or_else(|e| panic!("{variant}: {e:#}"));
     let trace = Trace::load(&format!("da3/{variant}/trace.safetensors")).unwrap();
     (model, trace)
 }
 
 fn run(model: &Da3Model, reference: &Trace, opts: &NetOptions) -> (NetOutput, OurTrace) {
-    let images = reference.get("input.images").unwrap().squeeze(0).unwrap();
+    let images = reference.get("input.images").unwrap().squeeze(0).unwrap().to_device(&common::test_device()).unwrap();
     let mut ours = OurTrace::new();
     let out = model.forward(&images, None, opts, Some(&mut ours)).unwrap();
     (out, ours)
@@ -63,7 +70,7 @@ fn compare_backbone(variant: &str, ours: &OurTrace, reference: &Trace) -> usize 
             continue;
         }
         let mine = ours.get(key).unwrap_or_else(|| panic!("{variant}: the engine recorded no `{key}`"));
-        assert_close(&format!("{variant} {key}"), mine, theirs, FEATURE_TOL);
+        assert_close(&format!("{variant} {key}"), mine, theirs, feature_tol());
         compared += 1;
     }
     compared
@@ -77,14 +84,14 @@ fn anyview_matches_reference_stage_by_stage() {
     assert!(n >= 10, "only {n} backbone stages compared");
     assert_eq!(out.reference_view, reference.index("bb.ref_view").unwrap(), "reference view");
     assert_ne!(out.reference_view, 0, "the fixture is chosen so that the reordering is exercised");
-    assert_close("depth", &out.depth, &reference.get("depth").unwrap(), OUTPUT_TOL);
-    assert_close("depth_conf", &out.depth_conf, &reference.get("depth_conf").unwrap(), OUTPUT_TOL);
-    assert_close("ray", out.ray.as_ref().unwrap(), &reference.get("ray").unwrap(), OUTPUT_TOL);
-    assert_close("ray_conf", out.ray_conf.as_ref().unwrap(), &reference.get("ray_conf").unwrap(), OUTPUT_TOL);
-    assert_close("pose_enc", out.pose_enc.as_ref().unwrap(), &reference.get("pose_enc").unwrap(), OUTPUT_TOL);
+    assert_close("depth", &out.depth, &reference.get("depth").unwrap(), output_tol());
+    assert_close("depth_conf", &out.depth_conf, &reference.get("depth_conf").unwrap(), output_tol());
+    assert_close("ray", out.ray.as_ref().unwrap(), &reference.get("ray").unwrap(), output_tol());
+    assert_close("ray_conf", out.ray_conf.as_ref().unwrap(), &reference.get("ray_conf").unwrap(), output_tol());
+    assert_close("pose_enc", out.pose_enc.as_ref().unwrap(), &reference.get("pose_enc").unwrap(), output_tol());
     let (e, k) = cameras_tensors(&out);
-    assert_close("extrinsics", &e, &reference.get("extrinsics").unwrap(), OUTPUT_TOL);
-    assert_close("intrinsics", &k, &reference.get("intrinsics").unwrap(), OUTPUT_TOL);
+    assert_close("extrinsics", &e, &reference.get("extrinsics").unwrap(), output_tol());
+    assert_close("intrinsics", &k, &reference.get("intrinsics").unwrap(), output_tol());
 }
 
 #[test]
@@ -107,10 +114,10 @@ fn swiglu_variant_matches_reference() {
     let (model, reference) = load("swiglu");
     let (out, ours) = run(&model, &reference, &NetOptions::default());
     compare_backbone("swiglu", &ours, &reference);
-    assert_close("depth", &out.depth, &reference.get("depth").unwrap(), OUTPUT_TOL);
-    assert_close("ray", out.ray.as_ref().unwrap(), &reference.get("ray").unwrap(), OUTPUT_TOL);
+    assert_close("depth", &out.depth, &reference.get("depth").unwrap(), output_tol());
+    assert_close("ray", out.ray.as_ref().unwrap(), &reference.get("ray").unwrap(), output_tol());
     let (e, _) = cameras_tensors(&out);
-    assert_close("extrinsics", &e, &reference.get("extrinsics").unwrap(), OUTPUT_TOL);
+    assert_close("extrinsics", &e, &reference.get("extrinsics").unwrap(), output_tol());
 }
 
 #[test]
@@ -119,14 +126,14 @@ fn metric_variant_matches_reference() {
     let (out, ours) = run(&model, &reference, &NetOptions::default());
     compare_backbone("metric", &ours, &reference);
     assert!(out.cameras.is_none(), "metric models predict no cameras");
-    assert_close("sky", out.sky.as_ref().unwrap(), &reference.get("sky").unwrap(), OUTPUT_TOL);
+    assert_close("sky", out.sky.as_ref().unwrap(), &reference.get("sky").unwrap(), output_tol());
     assert_close(
         "depth before sky fill",
         ours.get("depth_before_sky_fill").unwrap(),
         &reference.get("depth_before_sky_fill").unwrap(),
-        OUTPUT_TOL,
+        output_tol(),
     );
-    assert_close("depth", &out.depth, &reference.get("depth").unwrap(), OUTPUT_TOL);
+    assert_close("depth", &out.depth, &reference.get("depth").unwrap(), output_tol());
 }
 
 #[test]
@@ -136,10 +143,10 @@ fn nested_variant_matches_reference() {
     let scale = reference.get("scale_factor").unwrap();
     let theirs = common::host(&scale)[0] as f64;
     let ours = out.scale_factor.unwrap();
-    assert!((ours - theirs).abs() <= 2e-4 * theirs.abs(), "scale factor {ours} vs {theirs}");
-    assert_close("depth", &out.depth, &reference.get("depth").unwrap(), OUTPUT_TOL);
+    assert!((ours - theirs).abs() <= common::device_tol(2e-4) as f64 * theirs.abs(), "scale factor {ours} vs {theirs}");
+    assert_close("depth", &out.depth, &reference.get("depth").unwrap(), output_tol());
     let (e, _) = cameras_tensors(&out);
-    assert_close("extrinsics", &e, &reference.get("extrinsics").unwrap(), OUTPUT_TOL);
+    assert_close("extrinsics", &e, &reference.get("extrinsics").unwrap(), output_tol());
 }
 
 fn mats4(t: &Tensor) -> Vec<Matrix4<f64>> {
@@ -158,7 +165,7 @@ fn w2c_tensor(m: &[Matrix3x4<f64>]) -> Tensor {
 #[test]
 fn camera_conditioning_and_alignment_match_reference() {
     let (model, reference) = load("anyview");
-    let images = reference.get("input.images").unwrap().squeeze(0).unwrap();
+    let images = reference.get("input.images").unwrap().squeeze(0).unwrap().to_device(&common::test_device()).unwrap();
     let input_w2c = mats4(&reference.get("cond.extrinsics_in").unwrap());
     let input_k = mats3(&reference.get("cond.intrinsics_in").unwrap());
     let normed = normalize_extrinsics(&input_w2c).unwrap();
@@ -167,26 +174,26 @@ fn camera_conditioning_and_alignment_match_reference() {
         "normalised extrinsics",
         &Tensor::from_vec(normed_t, (normed.len(), 4, 4), &Device::Cpu).unwrap(),
         &reference.get("cond.extrinsics_norm").unwrap(),
-        FEATURE_TOL,
+        feature_tol(),
     );
     let condition: Vec<_> = normed.iter().zip(&input_k).map(|(e, k)| (e.fixed_view::<3, 4>(0, 0).into_owned(), *k)).collect();
     let mut ours = OurTrace::new();
     let out = model.forward(&images, Some(&condition), &NetOptions::default(), Some(&mut ours)).unwrap();
     assert_eq!(out.reference_view, 0, "conditioning disables the reference-view reordering");
-    assert_close("cam_enc tokens", &ours["cond.cam_enc"], &reference.get("cond.cam_enc").unwrap(), FEATURE_TOL);
-    assert_close("depth", &out.depth, &reference.get("cond.depth").unwrap(), OUTPUT_TOL);
-    assert_close("depth_conf", &out.depth_conf, &reference.get("cond.depth_conf").unwrap(), OUTPUT_TOL);
-    assert_close("pose_enc", out.pose_enc.as_ref().unwrap(), &reference.get("cond.pose_enc").unwrap(), OUTPUT_TOL);
+    assert_close("cam_enc tokens", &ours["cond.cam_enc"], &reference.get("cond.cam_enc").unwrap(), feature_tol());
+    assert_close("depth", &out.depth, &reference.get("cond.depth").unwrap(), output_tol());
+    assert_close("depth_conf", &out.depth_conf, &reference.get("cond.depth_conf").unwrap(), output_tol());
+    assert_close("pose_enc", out.pose_enc.as_ref().unwrap(), &reference.get("cond.pose_enc").unwrap(), output_tol());
     let (e, _) = cameras_tensors(&out);
-    assert_close("extrinsics", &e, &reference.get("cond.extrinsics").unwrap(), OUTPUT_TOL);
+    assert_close("extrinsics", &e, &reference.get("cond.extrinsics").unwrap(), output_tol());
 
     // API post-processing: Umeyama Sim(3) onto the predicted poses, user extrinsics kept, depth rescaled.
     let predicted: Vec<Matrix3x4<f64>> = out.cameras.as_ref().unwrap().iter().map(|(e, _)| *e).collect();
     let input: Vec<Matrix3x4<f64>> = input_w2c.iter().map(|m| m.fixed_view::<3, 4>(0, 0).into_owned()).collect();
     let aligned = align_to_input_extrinsics(&predicted, &input, true).unwrap();
-    assert_close("aligned extrinsics", &w2c_tensor(&aligned.extrinsics), &reference.get("cond.aligned_extrinsics").unwrap(), OUTPUT_TOL);
+    assert_close("aligned extrinsics", &w2c_tensor(&aligned.extrinsics), &reference.get("cond.aligned_extrinsics").unwrap(), output_tol());
     let depth = (out.depth / aligned.depth_divisor).unwrap();
-    assert_close("aligned depth", &depth, &reference.get("cond.aligned_depth").unwrap(), OUTPUT_TOL);
+    assert_close("aligned depth", &depth, &reference.get("cond.aligned_depth").unwrap(), output_tol());
 }
 
 #[test]
@@ -219,8 +226,8 @@ fn ray_pose_from_our_rays_matches_reference() {
     .unwrap();
     let e: Vec<Matrix3x4<f64>> = cams.iter().map(|c| c.0).collect();
     let k: Vec<f32> = cams.iter().flat_map(|c| c.1.transpose().as_slice().iter().map(|&v| v as f32).collect::<Vec<_>>()).collect();
-    assert_close("ray-pose extrinsics", &w2c_tensor(&e), &reference.get("raypose.extrinsics").unwrap(), 1e-4);
-    assert_close("ray-pose intrinsics", &Tensor::from_vec(k, (s, 3, 3), &Device::Cpu).unwrap(), &reference.get("raypose.intrinsics").unwrap(), 1e-4);
+    assert_close("ray-pose extrinsics", &w2c_tensor(&e), &reference.get("raypose.extrinsics").unwrap(), common::device_tol(1e-4));
+    assert_close("ray-pose intrinsics", &Tensor::from_vec(k, (s, 3, 3), &Device::Cpu).unwrap(), &reference.get("raypose.intrinsics").unwrap(), common::device_tol(1e-4));
 }
 
 #[test]
@@ -235,7 +242,7 @@ fn world_points_match_reference_exporter() {
         pts.extend(p.into_iter().flatten());
     }
     let ours = Tensor::from_vec(pts, (s, h, w, 3), &Device::Cpu).unwrap();
-    assert_close("world points", &ours, &reference.get("world_points").unwrap(), OUTPUT_TOL);
+    assert_close("world points", &ours, &reference.get("world_points").unwrap(), output_tol());
 }
 
 #[test]
@@ -254,7 +261,7 @@ fn bf16_checkpoints_load_into_f32_exactly() {
             .map(|(k, t)| (k.clone(), t.to_dtype(candle_core::DType::BF16).unwrap().to_dtype(dtype).unwrap()))
             .collect();
         candle_core::safetensors::save(&converted, dir.join("model.safetensors")).unwrap();
-        let model = Da3Model::load(dir.to_str().unwrap(), &Device::Cpu).unwrap();
+        let model = Da3Model::load(dir.to_str().unwrap(), &common::test_device()).unwrap();
         let reference = Trace::load("da3/anyview/trace.safetensors").unwrap();
         outputs.push(run(&model, &reference, &NetOptions::default()).0.depth);
     }
@@ -265,15 +272,15 @@ fn bf16_checkpoints_load_into_f32_exactly() {
 #[test]
 fn gaussians_match_reference() {
     let (model, reference) = load("anyview");
-    let images = reference.get("gs_small.input.images").unwrap().squeeze(0).unwrap();
+    let images = reference.get("gs_small.input.images").unwrap().squeeze(0).unwrap().to_device(&common::test_device()).unwrap();
     let opts = NetOptions { infer_gs: true, ..NetOptions::default() };
     let out = model.forward(&images, None, &opts, None).unwrap();
-    assert_close("depth", &out.depth, &reference.get("gs_small.depth").unwrap(), OUTPUT_TOL);
+    assert_close("depth", &out.depth, &reference.get("gs_small.depth").unwrap(), output_tol());
     let (e, _) = cameras_tensors(&out);
-    assert_close("extrinsics", &e, &reference.get("gs_small.extrinsics").unwrap(), OUTPUT_TOL);
+    assert_close("extrinsics", &e, &reference.get("gs_small.extrinsics").unwrap(), output_tol());
     let raw = out.gaussians_raw.as_ref().unwrap();
-    assert_close("raw gs", &raw.raw_gs, &reference.get("gs_small.gs.raw").unwrap(), OUTPUT_TOL);
-    assert_close("raw gs conf", &raw.raw_gs_conf, &reference.get("gs_small.gs.raw_conf").unwrap(), OUTPUT_TOL);
+    assert_close("raw gs", &raw.raw_gs, &reference.get("gs_small.gs.raw").unwrap(), output_tol());
+    assert_close("raw gs conf", &raw.raw_gs_conf, &reference.get("gs_small.gs.raw_conf").unwrap(), output_tol());
     let g = out.gaussians.as_ref().unwrap();
     for (name, ours) in [
         ("means", &g.means),
@@ -282,6 +289,6 @@ fn gaussians_match_reference() {
         ("harmonics", &g.harmonics),
         ("opacities", &g.opacities),
     ] {
-        assert_close(name, ours, &reference.get(&format!("gs_small.gs.{name}")).unwrap(), OUTPUT_TOL);
+        assert_close(name, ours, &reference.get(&format!("gs_small.gs.{name}")).unwrap(), output_tol());
     }
 }

@@ -153,12 +153,16 @@ impl Da3Net {
         };
         let mut timings = Vec::new();
         let mut clock = std::time::Instant::now();
-        let mut lap = |name: &'static str, timings: &mut Vec<_>| {
+        let device = images.device().clone();
+        let mut lap = |name: &'static str, timings: &mut Vec<_>| -> Result<()> {
+            // CUDA kernels run asynchronously: wait for a stage's work so that its time is its own (no-op on the CPU)
+            device.synchronize()?;
             timings.push((name, clock.elapsed()));
             clock = std::time::Instant::now();
+            Ok(())
         };
         let bb = self.backbone.forward(images, cam_token.as_ref(), opts.strategy, trace.as_deref_mut())?;
-        lap("backbone", &mut timings);
+        lap("backbone", &mut timings)?;
         let feats: Vec<Tensor> = bb.layers.iter().map(|l| l.patches.clone()).collect();
 
         let mut rng = StdRng::seed_from_u64(opts.seed);
@@ -200,7 +204,7 @@ impl Da3Net {
                 }
             }
         };
-        lap("head", &mut timings);
+        lap("head", &mut timings)?;
 
         if opts.use_ray_pose {
             let (Some(ray), Some(rc)) = (&out.ray, &out.ray_conf) else {
@@ -217,7 +221,7 @@ impl Da3Net {
             out.cameras = Some(decode_pose_encoding(&pose_enc, h, w)?);
             out.pose_enc = Some(pose_enc);
         }
-        lap("pose", &mut timings);
+        lap("pose", &mut timings)?;
 
         if opts.infer_gs {
             let gs = self.gs_head.as_ref().context("this model has no Gaussian head (DA3-GIANT and RGC models have one)")?;
@@ -242,7 +246,7 @@ impl Da3Net {
                 (None, None) => bail!("this model's Gaussian head has no adapter"),
             });
             out.gaussians_raw = Some(raw);
-            lap("gaussian head", &mut timings);
+            lap("gaussian head", &mut timings)?;
         }
         out.timings = timings;
         Ok(out)

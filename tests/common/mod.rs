@@ -7,9 +7,37 @@ use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::PathBuf;
+use std::sync::OnceLock;
 
 pub fn fixture_dir(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures").join(rel)
+}
+
+/// The device the network tests run on: `NODRIFT3R_TEST_DEVICE` = `cpu` (the default), `cuda` or `cuda:N` (a build
+/// with `--features cuda`, e.g. `NODRIFT3R_TEST_DEVICE=cuda cargo test --release --features cuda --test parity`).
+/// f32 matmuls on CUDA keep full f32 precision: TF32 is off (candle's default, set here so no test depends on it).
+pub fn test_device() -> Device {
+    static DEVICE: OnceLock<Device> = OnceLock::new();
+    DEVICE
+        .get_or_init(|| {
+            let spec = std::env::var("NODRIFT3R_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+            let device: nodrift3r::pipeline::ComputeDevice =
+                spec.parse().unwrap_or_else(|e| panic!("NODRIFT3R_TEST_DEVICE: {e:#}"));
+            candle_core::cuda::set_gemm_reduced_precision_f32(false);
+            device.candle().unwrap_or_else(|e| panic!("NODRIFT3R_TEST_DEVICE={spec}: {e:#}"))
+        })
+        .clone()
+}
+
+/// A tolerance measured on the CPU, widened for the test device: x1 on the CPU, x10 on CUDA (cuBLAS and candle's
+/// CUDA kernels sum in other orders and use the GPU's libm, so the last-ulp differences that the bounds cover
+/// grow; TF32 stays off).
+pub fn device_tol(cpu_tol: f32) -> f32 {
+    if test_device().is_cpu() {
+        cpu_tol
+    } else {
+        10.0 * cpu_tol
+    }
 }
 
 /// The named tensors of one reference trace file.

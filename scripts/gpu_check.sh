@@ -23,6 +23,8 @@ res=${RES:-504} views=${VIEWS:-6,12,24} repeats=${REPEATS:-5} dev=cuda:${CUDA_DE
 nvidia-smi --query-gpu=name,driver_version,compute_cap,memory.total --format=csv,noheader ||
   { echo "gpu_check: nvidia-smi failed: this needs a machine with an NVIDIA GPU and its driver" >&2; exit 1; }
 
+command -v cargo >/dev/null || { echo "gpu_check: needs a Rust toolchain (cargo) on this machine" >&2; exit 1; }
+
 if [[ -n "${CUDA_ROOT:-}" ]]; then
   lib=$CUDA_ROOT/lib64
   [[ -d "$lib" ]] || lib=$CUDA_ROOT/lib

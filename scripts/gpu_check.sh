@@ -31,7 +31,8 @@ if [[ -n "${CUDA_ROOT:-}" ]]; then
   export CUDA_PATH=$CUDA_ROOT CUDA_HOME=$CUDA_ROOT PATH=$CUDA_ROOT/bin:$PATH
   export LD_LIBRARY_PATH=$lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
 else
-  eval "$(scripts/fetch_cuda_toolkit.sh)"
+  toolkit_env=$(scripts/fetch_cuda_toolkit.sh)   # (a failure stops here; inside eval "$(...)" it would not)
+  eval "$toolkit_env"
 fi
 export CUDA_COMPUTE_CAP=${CUDA_COMPUTE_CAP:-$(nvidia-smi --query-gpu=compute_cap --format=csv,noheader | head -1 | tr -d '. ')}
 echo "gpu_check: $(nvcc --version | grep release), CUDA_COMPUTE_CAP=$CUDA_COMPUTE_CAP"

@@ -149,7 +149,11 @@ fn screenshot(viewer: &Viewer, camera: &str, (w, h): (u32, u32), bg: &str, ui: b
 
 /// The page's title once the virtual-time budget is spent ("... (ready)" after the first frame).
 fn page_title(viewer: &Viewer, query: &str) -> String {
-    let o = browse(&format!("{}?{query}", viewer.url), 320, 240, &["--dump-dom".into()], "dom");
+    page_title_at(viewer, query, (320, 240))
+}
+
+fn page_title_at(viewer: &Viewer, query: &str, (w, h): (u32, u32)) -> String {
+    let o = browse(&format!("{}?{query}", viewer.url), w, h, &["--dump-dom".into()], "dom");
     let dom = String::from_utf8_lossy(&o.stdout).into_owned();
     let start = dom.find("<title>").map(|i| i + 7).unwrap_or_else(|| panic!("no <title> in the dumped DOM: {dom}"));
     dom[start..start + dom[start..].find("</title>").unwrap()].to_string()
@@ -263,6 +267,28 @@ fn page_matches_render_through_each_camera() {
     };
     assert!(frustum(&ui), "no frustum of `side` near ({u}, {v}) in the UI view");
     assert!(!frustum(&plain), "ui=0 still draws frusta near ({u}, {v})");
+}
+
+/// Picking: looking through "front" in a 640x480 window (the camera fitted 2.5 times), a click on the apex of the
+/// "side" frustum (the side camera's centre) snaps the view to "side", and so does one 4 pixels off it; a click on
+/// empty canvas, and one on the apex with the UI off, leave the view where it was. The clicks are the pointer
+/// events a click sends, dispatched by the page (`click=X,Y`) to the element at that pixel.
+#[test]
+fn a_click_on_a_frustum_snaps_to_its_camera() {
+    let (_dir, out) = synthetic_out("picking", 300);
+    let viewer = Viewer::start(&out);
+    let [x, y, z] = SIDE_EYE;
+    let (u, v) = (2.5 * (230.0 * x / z + 121.5), 2.5 * (215.0 * y / z + 99.0));
+    let title = |query: String| page_title_at(&viewer, &query, (640, 480));
+    assert_eq!(title(format!("camera=front&click={u},{v}")), "nodrift3r view: side (ready)", "click at ({u}, {v})");
+    // 4 pixels off the apex along the image's diagonal is still within the 6-pixel pick tolerance
+    assert_eq!(title(format!("camera=front&click={},{}", u + 4.0, v - 4.0)), "nodrift3r view: side (ready)");
+    for (what, query) in [
+        ("empty canvas", format!("camera=front&click={},{}", u + 120.0, v + 150.0)),
+        ("the frustum's apex with ui=0", format!("camera=front&ui=0&click={u},{v}")),
+    ] {
+        assert_eq!(title(query), "nodrift3r view: front (ready)", "a click on {what} moved the view");
+    }
 }
 
 /// A reconstruction of the bundled photos by the tiny Gaussian-head model, in the page and in `render`; then the

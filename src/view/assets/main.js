@@ -1,8 +1,9 @@
 // The page: loads the scene and cameras OUT holds, draws them, and snaps to a camera on a click (frustum or
 // list) or from the URL. URL parameters: camera=NAME (start looking through that camera), ui=0 (no panel and
-// no frusta: a clean image), bg=R,G,B (background in [0, 1], as `render --background`).
-// When the first frame is drawn, window.ready is true and the title ends in "(ready)"; on failure the title
-// starts with "error:".
+// no frusta: a clean image), bg=R,G,B (background in [0, 1], as `render --background`), click=X,Y (once the first
+// frame is drawn, click there: the pointer events a click sends to whatever element is at that CSS pixel).
+// When the first frame is drawn, window.ready is true and the title, "nodrift3r view: CAMERA (ready)", names the
+// camera looked through (or "free view") from then on; on failure the title starts with "error:".
 import { parsePly } from './ply.js';
 import { gaussiansFromPly, pointsFromPly, SplatRenderer } from './splats.js';
 import { Frusta } from './frusta.js';
@@ -69,7 +70,7 @@ async function main() {
   const worldUp = cameras.length ? scale(axesOf(cameras[0])[1], -1) : [0, -1, 0];
   const controls = new Controls(canvas, {
     getView: () => state.view,
-    setView: (v) => { state.view = v; state.snapped = -1; request(); },
+    setView: (v) => { state.view = v; state.snapped = -1; showTitle(); request(); },
     onClick: (x, y) => {
       const [W, H] = size();
       const i = frusta.pick(state.view, fitted(state.view.K, W, H), x * devicePixelRatio, y * devicePixelRatio, state.snapped);
@@ -86,7 +87,13 @@ async function main() {
     const ahead = dot(sub(center, eyeOf(c)), axesOf(c)[2]);
     controls.resetPivot(ahead > 0 ? ahead : radius);
     document.querySelectorAll('#cameras button').forEach((b, j) => b.classList.toggle('on', j === i));
+    showTitle();
     request();
+  }
+
+  // (set at once, not on the next frame: headless browsers may draw no further frame once the page is idle)
+  function showTitle() {
+    if (window.ready) document.title = `nodrift3r view: ${state.snapped >= 0 ? cameras[state.snapped].name : 'free view'} (ready)`;
   }
 
   function request() {
@@ -109,7 +116,8 @@ async function main() {
     if (showUi) frusta.draw(state.view, intr, W, H, state.selected, state.snapped);
     if (!window.ready) {
       window.ready = true;
-      document.title = `nodrift3r view: ${state.snapped >= 0 ? cameras[state.snapped].name : 'free view'} (ready)`;
+      showTitle();
+      if (params.has('click')) replayClick(params.get('click').split(',').map(Number));
     }
   }
 
@@ -123,6 +131,14 @@ async function main() {
   const start = wanted === null ? 0 : cameras.findIndex((c) => c.name === wanted);
   if (start < 0) throw new Error(`no camera named "${wanted}" (cameras: ${cameras.map((c) => c.name).join(', ') || 'none'})`);
   if (cameras.length) snapTo(start); else request();
+}
+
+// A press and release at CSS pixel (x, y) on the element there, as a user's click without moving.
+function replayClick([x, y]) {
+  const target = document.elementFromPoint(x, y) ?? document.body;
+  const at = { clientX: x, clientY: y, button: 0, buttons: 1, pointerId: 1, isPrimary: true, bubbles: true };
+  target.dispatchEvent(new PointerEvent('pointerdown', at));
+  target.dispatchEvent(new PointerEvent('pointerup', { ...at, buttons: 0 }));
 }
 
 // The camera list and the mode button; returns the mode toggle.

@@ -14,6 +14,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::blas::{gemm_bf16_into, gemm_into, to_bf16, Threads};
 use super::ops::softmax_last;
+use super::softmax::softmax_row;
 
 /// Upper bound on the elements of one score block (generic path, all pairs at once).
 const MAX_SCORE_ELEMS: usize = 32 * 1024 * 1024;
@@ -182,16 +183,7 @@ impl CustomOp3 for CpuAttention {
                     return;
                 }
                 let row_scale = if self.bf16 { scale } else { 1.0 };
-                for row in s.chunks_exact_mut(nk) {
-                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * row_scale;
-                    let mut sum = 0f32;
-                    for x in row.iter_mut() {
-                        *x = (*x * row_scale - max).exp();
-                        sum += *x;
-                    }
-                    let inv = 1.0 / sum;
-                    row.iter_mut().for_each(|x| *x *= inv);
-                }
+                s.chunks_exact_mut(nk).for_each(|row| softmax_row(row, row_scale));
                 let product = unsafe {
                     if self.bf16 {
                         let p = &mut probs[..len * nk];

@@ -17,6 +17,7 @@ pub mod ref_view;
 pub mod rgc;
 pub mod rgc_init;
 pub mod rope;
+pub mod softmax;
 
 /// Named intermediate tensors, recorded on request for parity tests and debugging.
 pub type Trace = std::collections::BTreeMap<String, candle_core::Tensor>;

@@ -14,6 +14,9 @@ pub fn upsample_bilinear_ac(x: &Tensor, h: usize, w: usize, mode: UpsampleMode) 
     // candle's own op has no backward: a tracked input always takes the differentiable form
     let mode = if x.track_op() { UpsampleMode::Matmul } else { mode };
     match mode {
+        UpsampleMode::Native if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 => {
+            x.contiguous()?.apply_op1_no_bwd(&ParallelBilinear { h, w })
+        }
         // candle's identity shortcut copies the raw buffer, so hand it a contiguous tensor.
         UpsampleMode::Native => x.contiguous()?.upsample_bilinear2d(h, w, true),
         UpsampleMode::Matmul => {
@@ -26,15 +29,64 @@ pub fn upsample_bilinear_ac(x: &Tensor, h: usize, w: usize, mode: UpsampleMode) 
     }
 }
 
+/// candle's align_corners bilinear resize (the same f64 arithmetic, so the same bits), parallel over the N·C planes:
+/// candle's runs on one thread, and the head's upsamples of 128-256-channel maps took most of a second at 6 views.
+struct ParallelBilinear {
+    h: usize,
+    w: usize,
+}
+
+/// For each output index along one axis: the two source indices and the weight of the second (align_corners).
+fn bilinear_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f64)> {
+    let scale = if n_out > 1 { (n_in - 1) as f64 / (n_out - 1) as f64 } else { 0.0 };
+    (0..n_out)
+        .map(|o| {
+            let src = (scale * o as f64).max(0.0);
+            let i0 = (src.floor() as usize).min(n_in - 1);
+            (i0, (i0 + 1).min(n_in - 1), (src - i0 as f64).clamp(0.0, 1.0))
+        })
+        .collect()
+}
+
+impl candle_core::CustomOp1 for ParallelBilinear {
+    fn name(&self) -> &'static str {
+        "parallel-bilinear-align-corners"
+    }
+
+    fn cpu_fwd(&self, s: &candle_core::CpuStorage, l: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let src = crate::model::ops::contiguous_slice::<f32>(s, l, "bilinear upsample")?;
+        let (n, c, hi, wi) = l.shape().dims4()?;
+        let (h, w) = (self.h, self.w);
+        let shape = candle_core::Shape::from((n, c, h, w));
+        if (hi, wi) == (h, w) {
+            return Ok((candle_core::CpuStorage::F32(src.to_vec()), shape));
+        }
+        if hi == 0 || wi == 0 {
+            candle_core::bail!("bilinear upsample: empty {hi}x{wi} input");
+        }
+        let (rows, cols) = (bilinear_taps(hi, h), bilinear_taps(wi, w));
+        let mut dst = vec![0f32; n * c * h * w];
+        if !dst.is_empty() {
+            dst.par_chunks_mut(h * w).zip(src.par_chunks(hi * wi)).for_each(|(out, plane)| {
+                for (out_row, &(r0, r1, wh)) in out.chunks_exact_mut(w).zip(&rows) {
+                    let (top, bottom) = (&plane[r0 * wi..(r0 + 1) * wi], &plane[r1 * wi..(r1 + 1) * wi]);
+                    for (o, &(c0, c1, ww)) in out_row.iter_mut().zip(&cols) {
+                        let v_top = top[c0] as f64 * (1.0 - ww) + top[c1] as f64 * ww;
+                        let v_bottom = bottom[c0] as f64 * (1.0 - ww) + bottom[c1] as f64 * ww;
+                        *o = (v_top * (1.0 - wh) + v_bottom * wh) as f32;
+                    }
+                }
+            });
+        }
+        Ok((candle_core::CpuStorage::F32(dst), shape))
+    }
+}
+
 /// [n_out, n_in] linear-interpolation matrix of a 1-D resize with align_corners=True.
 pub(super) fn bilinear_matrix(n_in: usize, n_out: usize, device: &Device) -> candle_core::Result<Tensor> {
     let mut m = vec![0f32; n_out * n_in];
-    let scale = if n_out > 1 { (n_in - 1) as f64 / (n_out - 1) as f64 } else { 0.0 };
-    for o in 0..n_out {
-        let src = scale * o as f64;
-        let i0 = (src.floor() as usize).min(n_in - 1);
-        let i1 = (i0 + 1).min(n_in - 1);
-        let frac = (src - i0 as f64).clamp(0.0, 1.0);
+    for (o, (i0, i1, frac)) in bilinear_taps(n_in, n_out).into_iter().enumerate() {
         m[o * n_in + i0] += (1.0 - frac) as f32;
         m[o * n_in + i1] += frac as f32;
     }
@@ -461,6 +513,18 @@ mod tests {
         let v = linspace_f32(-0.5, 0.5, 5);
         assert_eq!(v, vec![-0.5, -0.25, 0.0, 0.25, 0.5]);
         assert_eq!(linspace_f32(0.3, 0.7, 1), vec![0.3f32]);
+    }
+
+    #[test]
+    fn parallel_upsample_is_candles_to_the_bit() {
+        for (hi, wi, ho, wo) in [(5, 5, 10, 10), (7, 4, 13, 9), (3, 4, 3, 4), (1, 2, 3, 5), (16, 17, 32, 34), (4, 4, 1, 1)] {
+            let x = Tensor::randn(0f32, 1.0, (2, 3, hi, wi), &Device::Cpu).unwrap();
+            let ours = upsample_bilinear_ac(&x, ho, wo, UpsampleMode::Native).unwrap();
+            let candle = x.upsample_bilinear2d(ho, wo, true).unwrap();
+            assert_eq!(ours.dims(), candle.dims());
+            let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&ours), bits(&candle), "{hi}x{wi} -> {ho}x{wo}");
+        }
     }
 
     #[test]

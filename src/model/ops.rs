@@ -261,6 +261,22 @@ mod tests {
             let diff = (fast - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(diff < 1e-4, "conv k{k} s{stride} p{pad}: max difference {diff}");
         }
+        // the shifted products over groups of images: 4 images of 16x256x256 make groups of 3 and 1 (the short
+        // last group lays its planes out anew over the first one's), 5 images of 16x6x9 one group of 5
+        for (n, h, w) in [(4, 256, 256), (5, 6, 9)] {
+            let c = SHIFTED_MIN_CHANNELS;
+            assert_eq!(SHIFTED_GROUP_BYTES / (4 * c * (h + 2) * (w + 2)) >= n, h < 100, "group sizes as described");
+            let x = Tensor::randn(0f32, 1.0, (n, c, h, w), &dev).unwrap();
+            let conv = Conv2d::from_tensors(
+                Tensor::randn(0f32, 0.3, (3, c, 3, 3), &dev).unwrap(),
+                Some(Tensor::randn(0f32, 1.0, 3, &dev).unwrap()),
+                1,
+                1,
+            )
+            .unwrap();
+            let diff = (conv.forward(&x).unwrap() - conv.forward_candle(&x).unwrap()).unwrap().abs().unwrap().max_all().unwrap();
+            assert!(diff.to_scalar::<f32>().unwrap() < 1e-4, "{n} images of {h}x{w}: max difference {diff}");
+        }
         let up = PatchConvTranspose2d {
             weight: Tensor::randn(0f32, 1.0, (6, 5, 4, 4), &dev).unwrap(),
             bias: Tensor::randn(0f32, 1.0, 5, &dev).unwrap(),
@@ -457,6 +473,10 @@ const IM2COL_TILE_BYTES: usize = 32 << 20;
 /// inner dimension of `c` are memory-bound and im2col's single product is faster (3 -> 64 channels at
 /// 256x256, batch 2: 113 ms im2col vs 198 ms shifted; about even at 16; shifted ahead from 32).
 const SHIFTED_MIN_CHANNELS: usize = 16;
+
+/// Bytes of padded input that the shifted-product forward gathers into one set of products (several images of a
+/// small map, one image of a large one): bounds its scratch memory.
+const SHIFTED_GROUP_BYTES: usize = 16 << 20;
 
 /// 2D convolution with PyTorch's weight layout [out, in, k, k] and an optional bias.
 ///
@@ -735,13 +755,17 @@ impl ConvOp {
         };
         let mut y = vec![zero::<T>(); g.n * g.out_len()];
         if g.s == 1 && c >= SHIFTED_MIN_CHANNELS {
-            // k*k accumulated products over shifted views of the zero-padded image, computed on the padded
-            // row width; the extra columns are dropped by the epilogue
+            // k*k accumulated products over shifted views of the zero-padded images, computed on the padded
+            // row width; the extra columns are dropped by the epilogue. Images of a small map go into the same
+            // products (their padded planes side by side per channel): one product per tap over the group instead
+            // of one per image, which left the 16x16 and 32x32 levels of the DPT head far below the gemm's speed.
             let (h, w, p) = (g.h, g.w, g.p);
             let (hp, wp) = (h + 2 * p, w + 2 * p);
+            let plane = hp * wp;
+            let group = (SHIFTED_GROUP_BYTES / (std::mem::size_of::<T>() * c * plane).max(1)).clamp(1, g.n.max(1));
             // slack after the last plane: the shifted views of the final row read up to k-1 values past it
-            let mut padded = vec![zero::<T>(); c * hp * wp + k];
-            let mut wide = vec![zero::<T>(); co * ho * wp];
+            let mut padded = vec![zero::<T>(); c * group * plane + k];
+            let mut wide = vec![zero::<T>(); co * group * plane];
             // the weight as k*k contiguous [co, c] taps (BLAS takes no other layout)
             let mut taps = vec![zero::<T>(); k * k * co * c];
             for (o, row) in wt.chunks_exact(c * k * k).enumerate() {
@@ -753,41 +777,52 @@ impl ConvOp {
             }
             let bf16 = self.bf16 && T::DTYPE == DType::F32;
             let taps_bf16 = bf16.then(|| blas::to_bf16(f32_slice(&taps)));
-            for (img, yo) in x.chunks_exact(g.in_len()).zip(y.chunks_exact_mut(g.out_len())) {
-                for ci in 0..c {
-                    for r in 0..h {
-                        let dst = (ci * hp + r + p) * wp + p;
-                        padded[dst..dst + w].copy_from_slice(&img[(ci * h + r) * w..(ci * h + r + 1) * w]);
+            for (imgs, ys) in x.chunks(group * g.in_len()).zip(y.chunks_mut(group * g.out_len())) {
+                let n = imgs.len() / g.in_len();
+                // channel ci of image i at plane (ci * n + i); the last image needs only its ho output rows. Only
+                // plane interiors are ever written, so the borders stay zero whatever n a group has (and what a
+                // shorter last group leaves past its planes is read only into dropped columns)
+                let span = n * plane;
+                let cols = (n - 1) * plane + ho * wp;
+                for (i, img) in imgs.chunks_exact(g.in_len()).enumerate() {
+                    for ci in 0..c {
+                        for r in 0..h {
+                            let dst = (ci * n + i) * plane + (r + p) * wp + p;
+                            padded[dst..dst + w].copy_from_slice(&img[(ci * h + r) * w..(ci * h + r + 1) * w]);
+                        }
                     }
                 }
-                let padded_bf16 = bf16.then(|| blas::to_bf16(f32_slice(&padded)));
+                let padded_bf16 = bf16.then(|| blas::to_bf16(f32_slice(&padded[..c * span + k])));
                 for tap in 0..k * k {
                     let (shift, accumulate) = ((tap / k) * wp + tap % k, tap > 0);
-                    // SAFETY: lhs is the [co, c] tap, rhs is [c, ho*wp] inside `padded` (plus slack) shifted by
-                    // the tap's offset, dst is the [co, ho*wp] `wide`.
+                    // SAFETY: lhs is the [co, c] tap, rhs is [c, cols] inside `padded` (row stride n*plane, plus
+                    // slack) shifted by the tap's offset, dst is the [co, cols] `wide` (row stride `span`).
                     unsafe {
                         match (&taps_bf16, &padded_bf16) {
                             (Some(tb), Some(pb)) => blas::gemm_bf16_into(
-                                (co, ho * wp, c),
-                                wide.as_mut_ptr() as *mut f32, ho * wp, accumulate,
+                                (co, cols, c),
+                                wide.as_mut_ptr() as *mut f32, span, accumulate,
                                 tb.as_ptr().add(tap * co * c), (1, c),
-                                pb.as_ptr().add(shift), (1, hp * wp),
+                                pb.as_ptr().add(shift), (1, span),
                                 Threads::All,
                             )
                             .expect("bf16 products are only selected where MKL takes them"),
                             _ => gemm_into(
-                                (co, ho * wp, c),
-                                wide.as_mut_ptr(), ho * wp, (accumulate, one::<T>()),
+                                (co, cols, c),
+                                wide.as_mut_ptr(), span, (accumulate, one::<T>()),
                                 taps.as_ptr().add(tap * co * c), (1, c),
-                                padded.as_ptr().add(shift), (1, hp * wp),
+                                padded.as_ptr().add(shift), (1, span),
                                 Threads::All,
                             ),
                         }
                     }
                 }
-                yo.par_chunks_mut(hw_o).zip(wide.par_chunks(ho * wp)).enumerate().for_each(|(ch, (dst, src))| {
+                // output plane (i, ch) from row ch of `wide`, at image i's plane
+                ys.par_chunks_mut(hw_o).enumerate().for_each(|(j, dst)| {
+                    let (i, ch) = (j / co, j % co);
+                    let src = &wide[ch * span + i * plane..];
                     let bb = bias(ch);
-                    for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks_exact(wp)) {
+                    for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks(wp)) {
                         d.iter_mut().zip(&s[..wo]).for_each(|(d, &s)| *d = finish(s, bb));
                     }
                 });

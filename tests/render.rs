@@ -4,26 +4,10 @@
 //! (lavapipe: `apt-get install mesa-vulkan-drivers libvulkan1`).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_nodrift3r"))
-}
-
-fn repo(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
-}
-
-fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("nodrift3r-render-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+mod common;
+use common::cli::{bin, repo, stderr, temp_dir};
 
 fn render(args: &[&str], scene: &Path, out: &Path) -> Output {
     bin().arg("render").arg(scene).arg("-o").arg(out).args(args).output().unwrap()

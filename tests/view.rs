@@ -13,24 +13,8 @@ use std::time::{Duration, Instant};
 use image::RgbImage;
 use splat_wgpu::Gaussians;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_nodrift3r"))
-}
-
-fn repo(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
-}
-
-fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("nodrift3r-view-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+mod common;
+use common::cli::{bin, repo, stderr, temp_dir};
 
 /// A running `nodrift3r view`, stopped when dropped.
 struct Viewer {

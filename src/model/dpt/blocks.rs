@@ -289,7 +289,8 @@ impl ResidualConvUnit {
     }
 
     pub(super) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let y = self.conv2.forward(&self.conv1.forward(&x.relu()?)?.relu()?)?;
+        // (the inner ReLU fused into conv1's epilogue: same values, one pass over the map fewer)
+        let y = self.conv2.forward(&self.conv1.forward_relu(&x.relu()?)?)?;
         y + x
     }
 }
@@ -389,11 +390,11 @@ impl OutputConv2 {
     }
 
     pub(super) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let mut y = self.conv0.forward(x)?;
-        if let Some(norm) = &self.norm {
-            y = norm.forward_channels(&y)?;
-        }
-        self.conv_out.forward(&y.relu()?)
+        let y = match &self.norm {
+            Some(norm) => norm.forward_channels(&self.conv0.forward(x)?)?.relu()?,
+            None => self.conv0.forward_relu(x)?,
+        };
+        self.conv_out.forward(&y)
     }
 }
 

@@ -42,7 +42,11 @@ impl ComputeDevice {
         match self {
             Self::Cpu => Ok(Device::Cpu),
             Self::Cuda(i) => Device::new_cuda(*i).with_context(|| {
-                format!("cannot open CUDA device {i} (build with `--features cuda` on a machine with the CUDA toolkit)")
+                if cfg!(feature = "cuda") {
+                    format!("cannot open CUDA device {i}: this needs an NVIDIA GPU and its driver (CUDA 13.0 or newer, >= 580)")
+                } else {
+                    format!("cannot open CUDA device {i}: this build has no CUDA (build with `--features cuda`, see the README's CUDA build)")
+                }
             }),
         }
     }

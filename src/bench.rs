@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use std::time::{Duration, Instant};
 
 use crate::config::preset;
-use crate::model::net::{Da3Model, NetOptions};
+use crate::model::net::{Da3Model, NetOptions, NetOutput};
 use crate::weights::RandomWeights;
 
 #[derive(Debug, Clone)]
@@ -77,38 +77,65 @@ pub fn run(preset_name: &str, views: &[usize], resolution: usize, repeats: usize
     Ok(rows)
 }
 
-/// Runs `images` once more with f32 products and compares with the bf16 run: depth relative error (median and
-/// 99th percentile over pixels), ray-direction angle, camera rotation angle and translation difference.
+/// Runs `images` once more with f32 products and compares with the bf16 run.
 fn bf16_accuracy(model: &Da3Model, images: &Tensor) -> Result<String> {
     use crate::model::blas::{set_precision, Precision};
     let low = model.forward(images, None, &NetOptions::default(), None)?;
     set_precision(Precision::F32)?;
     let full = model.forward(images, None, &NetOptions::default(), None);
     set_precision(Precision::Bf16)?;
-    let full = full?;
-    let rel = ((&low.depth - &full.depth)?.abs()? / full.depth.abs()?.clamp(1e-6, f64::MAX)?)?;
-    let mut rel: Vec<f32> = rel.flatten_all()?.to_vec1()?;
-    rel.sort_by(f32::total_cmp);
-    let at = |q: f64| rel[((rel.len() - 1) as f64 * q).round() as usize];
-    let mut parts = vec![format!("bf16 vs f32: depth rel. error median {:.2e}, p99 {:.2e}", at(0.5), at(0.99))];
-    if let (Some(a), Some(b)) = (&low.ray, &full.ray) {
-        let dir = |r: &Tensor| -> Result<Tensor> { let d = r.narrow(3, 3, 3)?; Ok(d.broadcast_div(&d.sqr()?.sum_keepdim(3)?.sqrt()?)?) };
-        let cos: Vec<f32> = (dir(a)? * dir(b)?)?.sum(3)?.flatten_all()?.to_vec1()?;
-        let worst = cos.iter().map(|c| c.clamp(-1.0, 1.0).acos().to_degrees()).fold(0f32, f32::max);
-        parts.push(format!("ray direction max {worst:.3} deg"));
-    }
-    if let (Some(a), Some(b)) = (&low.pose_enc, &full.pose_enc) {
-        let (a, b): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (a.to_vec2()?, b.to_vec2()?);
-        let (mut rot, mut trans) = (0f64, 0f64);
-        for (pa, pb) in a.iter().zip(&b) {
-            let dot: f64 = (3..7).map(|i| (pa[i] * pb[i]) as f64).sum::<f64>().abs();
-            let norms = (3..7).map(|i| (pa[i] * pa[i]) as f64).sum::<f64>().sqrt() * (3..7).map(|i| (pb[i] * pb[i]) as f64).sum::<f64>().sqrt();
-            rot = rot.max(2.0 * (dot / norms).clamp(-1.0, 1.0).acos().to_degrees());
-            trans = trans.max((0..3).map(|i| ((pa[i] - pb[i]) as f64).powi(2)).sum::<f64>().sqrt());
+    Ok(format!("bf16 vs f32: {}", PrecisionGap::between(&low, &full?)?))
+}
+
+/// How far a run with lower-precision products (`low`) is from the f32 run (`full`): depth relative error (median and
+/// 99th percentile over pixels), the largest ray-direction angle, camera rotation angle and translation difference.
+#[derive(Debug, Clone, Copy)]
+pub struct PrecisionGap {
+    pub depth_median: f32,
+    pub depth_p99: f32,
+    pub ray_max_deg: Option<f32>,
+    pub rotation_max_deg: Option<f64>,
+    pub translation_max: Option<f64>,
+}
+
+impl PrecisionGap {
+    pub fn between(low: &NetOutput, full: &NetOutput) -> Result<Self> {
+        let rel = ((&low.depth - &full.depth)?.abs()? / full.depth.abs()?.clamp(1e-6, f64::MAX)?)?;
+        let mut rel: Vec<f32> = rel.flatten_all()?.to_vec1()?;
+        rel.sort_by(f32::total_cmp);
+        let at = |q: f64| rel[((rel.len() - 1) as f64 * q).round() as usize];
+        let mut gap = Self { depth_median: at(0.5), depth_p99: at(0.99), ray_max_deg: None, rotation_max_deg: None, translation_max: None };
+        if let (Some(a), Some(b)) = (&low.ray, &full.ray) {
+            let dir = |r: &Tensor| -> Result<Tensor> { let d = r.narrow(3, 3, 3)?; Ok(d.broadcast_div(&d.sqr()?.sum_keepdim(3)?.sqrt()?)?) };
+            let cos: Vec<f32> = (dir(a)? * dir(b)?)?.sum(3)?.flatten_all()?.to_vec1()?;
+            gap.ray_max_deg = Some(cos.iter().map(|c| c.clamp(-1.0, 1.0).acos().to_degrees()).fold(0f32, f32::max));
         }
-        parts.push(format!("camera rotation max {rot:.3} deg, translation max {trans:.2e}"));
+        if let (Some(a), Some(b)) = (&low.pose_enc, &full.pose_enc) {
+            let (a, b): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (a.to_vec2()?, b.to_vec2()?);
+            let (mut rot, mut trans) = (0f64, 0f64);
+            for (pa, pb) in a.iter().zip(&b) {
+                let dot: f64 = (3..7).map(|i| (pa[i] * pb[i]) as f64).sum::<f64>().abs();
+                let norms = (3..7).map(|i| (pa[i] * pa[i]) as f64).sum::<f64>().sqrt() * (3..7).map(|i| (pb[i] * pb[i]) as f64).sum::<f64>().sqrt();
+                rot = rot.max(2.0 * (dot / norms).clamp(-1.0, 1.0).acos().to_degrees());
+                trans = trans.max((0..3).map(|i| ((pa[i] - pb[i]) as f64).powi(2)).sum::<f64>().sqrt());
+            }
+            (gap.rotation_max_deg, gap.translation_max) = (Some(rot), Some(trans));
+        }
+        Ok(gap)
     }
-    Ok(parts.join(", "))
+}
+
+impl std::fmt::Display for PrecisionGap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "depth rel. error median {:.2e}, p99 {:.2e}", self.depth_median, self.depth_p99)?;
+        if let Some(r) = self.ray_max_deg {
+            write!(f, ", ray direction max {r:.3} deg")?;
+        }
+        if let (Some(r), Some(t)) = (self.rotation_max_deg, self.translation_max) {
+            write!(f, ", camera rotation max {r:.3} deg, translation max {t:.2e}")?;
+        }
+        Ok(())
+    }
 }
 
 pub fn format_row(preset_name: &str, r: &BenchRow) -> String {

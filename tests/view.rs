@@ -281,15 +281,7 @@ fn a_click_on_a_frustum_snaps_to_its_camera() {
 fn reconstruction_and_its_points_in_the_page() {
     let dir = temp_dir("recon");
     let out = dir.join("out");
-    let o = bin()
-        .arg("reconstruct")
-        .arg(repo("fixtures/examples"))
-        .arg("--model")
-        .arg(repo("fixtures/da3/anyview"))
-        .args(["--process-res", "98", "--export", "gs_ply,cameras,points", "-o"])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = common::cli::reconstruct(&[&repo("fixtures/examples")], &common::cli::tiny_model(), &out, &["--export", "gs_ply,cameras,points"]);
     assert!(o.status.success(), "reconstruct failed: {}", stderr(&o));
     render(&out.join("gaussians.ply"), &out.join("cameras.json"), "0,0,0", &dir.join("render"));
     {

@@ -12,9 +12,8 @@ use nodrift3r::prediction::Prediction;
 use serde_json::Value;
 use splat_wgpu::{Gaussians, SH_C0};
 
-fn repo(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
-}
+mod common;
+use common::cli::{self, repo};
 
 /// One reconstruction of two example views, every format exported; shared by the tests.
 fn exported() -> &'static (Prediction, PathBuf) {
@@ -287,7 +286,7 @@ fn bad_files_are_named_and_refused() {
 
 #[test]
 fn export_help_and_errors_list_the_web_formats() {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_nodrift3r")).args(["reconstruct", "--help"]).output().unwrap();
+    let out = cli::bin().args(["reconstruct", "--help"]).output().unwrap();
     let help = String::from_utf8_lossy(&out.stdout);
     for f in ["glb: scene.glb", "spz: gaussians.spz", "splat: gaussians.splat", "gs_ply"] {
         assert!(help.contains(f), "--help lacks `{f}`: {help}");
@@ -295,17 +294,7 @@ fn export_help_and_errors_list_the_web_formats() {
     let err = parse_formats("npz,webp").unwrap_err().to_string();
     assert!(err.contains("webp") && err.contains("glb | spz | splat"), "{err}");
     // a model without a Gaussian head fails before anything is written
-    let dir = std::env::temp_dir().join(format!("nodrift3r-web-nogs-{}", std::process::id()));
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_nodrift3r"))
-        .arg("reconstruct")
-        .arg(repo("fixtures/examples/view_0.jpg"))
-        .arg("--model")
-        .arg(repo("fixtures/da3/swiglu"))
-        .args(["--process-res", "56", "--export", "points,glb,spz", "-o"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
-    let left = std::fs::read_dir(&dir).map(|d| d.count()).unwrap_or(0);
-    assert_eq!(left, 0, "a failed export left files");
+    let out = cli::temp_dir("web-nogs").join("out");
+    let o = cli::reconstruct(&[&repo("fixtures/examples/view_0.jpg")], &repo("fixtures/da3/swiglu"), &out, &["--export", "points,glb,spz"]);
+    cli::assert_clean_failure(&o, &out, &["no Gaussian head"]);
 }

@@ -18,6 +18,7 @@ pub mod rgc;
 pub mod rgc_init;
 pub mod rope;
 pub mod softmax;
+pub mod winograd;
 
 /// Named intermediate tensors, recorded on request for parity tests and debugging.
 pub type Trace = std::collections::BTreeMap<String, candle_core::Tensor>;

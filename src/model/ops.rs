@@ -7,6 +7,7 @@ use rayon::prelude::*;
 use std::sync::{Arc, OnceLock};
 
 use super::blas::{self, gemm_into, Precision, Threads};
+use super::winograd::{self, Conv3x3, Tiling};
 
 /// LayerNorm over the last dimension with an explicit epsilon (DA3 mixes 1e-6 and 1e-5).
 #[derive(Debug, Clone)]
@@ -240,9 +241,10 @@ mod tests {
     fn fast_convolutions_match_candle() {
         let dev = Device::Cpu;
         for (c_in, c_out, k, stride, pad, h, w) in
-            [(5, 7, 3, 1, 1, 11, 13), (16, 7, 3, 1, 1, 11, 13), (4, 6, 1, 1, 0, 9, 8), (20, 6, 1, 1, 0, 9, 8), (3, 8, 3, 2, 1, 10, 15), (3, 4, 14, 14, 0, 28, 42)]
+            [(5, 7, 3, 1, 1, 11, 13), (16, 7, 3, 1, 1, 11, 13), (16, 7, 3, 1, 2, 11, 13), (4, 6, 1, 1, 0, 9, 8), (20, 6, 1, 1, 0, 9, 8), (3, 8, 3, 2, 1, 10, 15), (3, 4, 14, 14, 0, 28, 42)]
         {
-            // (the first of each stride-1 pair runs im2col, the second the shifted products)
+            // (the first of each stride-1 group runs im2col; then 3x3 padding 1 takes Winograd, padding 2 and 1x1
+            // the shifted products)
             let x = Tensor::randn(0f32, 1.0, (2, c_in, h, w), &dev).unwrap();
             let conv = Conv2d {
                 weight: Tensor::randn(0f32, 1.0, (c_out, c_in, k, k), &dev).unwrap(),
@@ -261,17 +263,18 @@ mod tests {
             let diff = (fast - reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(diff < 1e-4, "conv k{k} s{stride} p{pad}: max difference {diff}");
         }
-        // the shifted products over groups of images: 4 images of 16x256x256 make groups of 3 and 1 (the short
-        // last group lays its planes out anew over the first one's), 5 images of 16x6x9 one group of 5
+        // the shifted products over groups of images (3x3 with padding 2: Winograd takes padding 1): 4 images of
+        // 16x256x256 make groups of 3 and 1 (the short last group lays its planes out anew over the first one's),
+        // 5 images of 16x6x9 one group of 5
         for (n, h, w) in [(4, 256, 256), (5, 6, 9)] {
             let c = SHIFTED_MIN_CHANNELS;
-            assert_eq!(SHIFTED_GROUP_BYTES / (4 * c * (h + 2) * (w + 2)) >= n, h < 100, "group sizes as described");
+            assert_eq!(SHIFTED_GROUP_BYTES / (4 * c * (h + 4) * (w + 4)) >= n, h < 100, "group sizes as described");
             let x = Tensor::randn(0f32, 1.0, (n, c, h, w), &dev).unwrap();
             let conv = Conv2d::from_tensors(
                 Tensor::randn(0f32, 0.3, (3, c, 3, 3), &dev).unwrap(),
                 Some(Tensor::randn(0f32, 1.0, 3, &dev).unwrap()),
                 1,
-                1,
+                2,
             )
             .unwrap();
             let diff = (conv.forward(&x).unwrap() - conv.forward_candle(&x).unwrap()).unwrap().abs().unwrap().max_all().unwrap();
@@ -478,10 +481,18 @@ const SHIFTED_MIN_CHANNELS: usize = 16;
 /// small map, one image of a large one): bounds its scratch memory.
 const SHIFTED_GROUP_BYTES: usize = 16 << 20;
 
+/// The Winograd tiling of 3x3 stride-1 convolutions (F(2x2, 3x3)); `NODRIFT3R_CONV3X3=direct` keeps the shifted
+/// products instead (for A/B timings and accuracy comparisons).
+fn winograd() -> Option<Tiling> {
+    static CHOICE: OnceLock<Option<Tiling>> = OnceLock::new();
+    *CHOICE.get_or_init(|| (std::env::var("NODRIFT3R_CONV3X3").as_deref() != Ok("direct")).then_some(winograd::F2))
+}
+
 /// 2D convolution with PyTorch's weight layout [out, in, k, k] and an optional bias.
 ///
 /// On the CPU (f32 / f64) it is one custom op (`ConvOp`) whether or not the tensors record gradients:
-/// stride 1 with at least [`SHIFTED_MIN_CHANNELS`] input channels runs as k*k accumulated products over
+/// with at least [`SHIFTED_MIN_CHANNELS`] input channels, 3x3 stride-1 padding-1 runs as Winograd's F(2x2, 3x3)
+/// (`winograd.rs`; the DPT heads' convolutions), other stride-1 ones as k*k accumulated products over
 /// shifted views of the zero-padded input (no unfolded copy), everything else as im2col + one matrix
 /// product per tile of output rows (candle's direct CPU convolution reached ~12 GFLOP/s here, a third of
 /// its matmul). Its backward is hand-written and computes only what is tracked: dX = col2im(Wᵀ·dY),
@@ -753,6 +764,10 @@ impl ConvOp {
                 zero::<T>()
             }
         };
+        let bf16 = self.bf16 && T::DTYPE == DType::F32;
+        if let Some(tiling) = winograd().filter(|_| g.s == 1 && g.k == 3 && g.p == 1 && c >= SHIFTED_MIN_CHANNELS && !bf16) {
+            return tiling.forward(&Conv3x3 { n: g.n, c, h: g.h, w: g.w, co }, x, wt, b, relu);
+        }
         let mut y = vec![zero::<T>(); g.n * g.out_len()];
         if g.s == 1 && c >= SHIFTED_MIN_CHANNELS {
             // k*k accumulated products over shifted views of the zero-padded images, computed on the padded
@@ -775,7 +790,6 @@ impl ConvOp {
                     }
                 }
             }
-            let bf16 = self.bf16 && T::DTYPE == DType::F32;
             let taps_bf16 = bf16.then(|| blas::to_bf16(f32_slice(&taps)));
             for (imgs, ys) in x.chunks(group * g.in_len()).zip(y.chunks_mut(group * g.out_len())) {
                 let n = imgs.len() / g.in_len();

@@ -1,0 +1,302 @@
+//! 3×3, stride-1, padding-1 convolutions by Winograd's minimal filtering F(m×m, 3×3) (Lavin & Gray, "Fast
+//! Algorithms for Convolutional Neural Networks", 2016): every m×m output tile comes from its (m+2)×(m+2) input
+//! tile through (m+2)² products per (input, output) channel pair instead of 9m², so the convolution becomes
+//! (m+2)² matrix products of [co, c] transformed kernels with [c, tiles] transformed inputs. `Y = Aᵀ [(G g Gᵀ) ⊙
+//! (Bᵀ d B)] A`, summed over input channels; the kernel transform runs in f64 and is rounded once.
+//!
+//! Only F(2×2, 3×3) is used (2.25× fewer multiply-adds than the direct sum, transform coefficients 0, ±1, ±½):
+//! F(4×4, 3×3) (4× fewer) was tried and moved the parity fixtures' Gaussian rotations to 5.2e-5, past their
+//! 3e-5 bound, and its larger transforms made it no faster here.
+//!
+//! The transforms run over whole rows of tiles: each input row is split into its m phases (pixels m·k + q),
+//! so that every combination is one contiguous, vectorisable loop over the tiles of the row.
+
+use candle_core::WithDType;
+use rayon::prelude::*;
+
+use super::blas::{gemm_into, Threads};
+use super::ops::zero;
+
+/// Bytes of one block of transformed input tiles (and of its products): bounds the scratch memory, and keeps
+/// a block's operands in cache between the transforms and the products.
+const BLOCK_BYTES: usize = 8 << 20;
+
+/// Fewest tiles per block, so that the products keep a wide inner loop even for 1024-channel maps.
+const MIN_BLOCK_TILES: usize = 64;
+
+/// The three matrices of one F(m×m, 3×3): `bt` [a, a], `g` [a, 3], `at` [m, a], row-major, a = m + 2.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Tiling {
+    m: usize,
+    bt: &'static [f64],
+    g: &'static [f64],
+    at: &'static [f64],
+}
+
+/// F(2×2, 3×3): interpolation points 0, ±1, ∞; every transform coefficient is 0, ±1 or ±½.
+pub(crate) const F2: Tiling = Tiling {
+    m: 2,
+    #[rustfmt::skip]
+    bt: &[1., 0., -1., 0.,  0., 1., 1., 0.,  0., -1., 1., 0.,  0., 1., 0., -1.],
+    #[rustfmt::skip]
+    g: &[1., 0., 0.,  0.5, 0.5, 0.5,  0.5, -0.5, 0.5,  0., 0., 1.],
+    #[rustfmt::skip]
+    at: &[1., 1., 1., 0.,  0., 1., -1., -1.],
+};
+
+/// The geometry of a batch: input [n, c, h, w], weight [co, c, 3, 3], output [n, co, h, w].
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Conv3x3 {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub co: usize,
+}
+
+/// `dst = Σ_j coef[j] · src(j)` over the nonzero coefficients, one contiguous pass per term.
+#[inline(always)]
+fn combine<'a, T: WithDType>(dst: &mut [T], coef: &[f64], src: impl Fn(usize) -> &'a [T]) {
+    let mut first = true;
+    for (j, &cf) in coef.iter().enumerate() {
+        if cf == 0.0 {
+            continue;
+        }
+        let (s, cf) = (src(j), T::from_f64(cf));
+        if first {
+            dst.iter_mut().zip(s).for_each(|(d, &v)| *d = v * cf);
+            first = false;
+        } else {
+            dst.iter_mut().zip(s).for_each(|(d, &v)| *d += v * cf);
+        }
+    }
+    if first {
+        dst.fill(zero::<T>());
+    }
+}
+
+impl Tiling {
+    fn a(&self) -> usize {
+        self.m + 2
+    }
+
+    /// The kernel transform `G g Gᵀ` of every (output, input) channel pair, as a² [co, c] matrices.
+    fn transform_kernels<T: WithDType>(&self, co: usize, c: usize, wt: &[T]) -> Vec<T> {
+        let a = self.a();
+        let mut u = vec![zero::<T>(); a * a * co * c];
+        for (pair, k) in wt.chunks_exact(9).enumerate() {
+            // G k: [a, 3], then (G k) Gᵀ: [a, a]
+            let mut gk = vec![0f64; a * 3];
+            for r in 0..a {
+                for j in 0..3 {
+                    gk[r * 3 + j] = (0..3).map(|t| self.g[r * 3 + t] * k[t * 3 + j].to_f64()).sum();
+                }
+            }
+            for r in 0..a {
+                for s in 0..a {
+                    let v: f64 = (0..3).map(|t| gk[r * 3 + t] * self.g[s * 3 + t]).sum();
+                    u[(r * a + s) * co * c + pair] = T::from_f64(v);
+                }
+            }
+        }
+        u
+    }
+
+    /// The column half of `Bᵀ d B` for one input row (`None`: a padding row) and every tile of a tile row:
+    /// `out` = [a][tw], entry (s, tx) combining the row's pixels m·tx - 1 ..= m·tx + m. `phases` is scratch of
+    /// m·(tw+1).
+    fn column_combos<T: WithDType>(&self, row: Option<&[T]>, tw: usize, phases: &mut [T], out: &mut [T]) {
+        let Some(row) = row else {
+            out.fill(zero::<T>());
+            return;
+        };
+        let (m, a) = (self.m, self.a());
+        // phase q holds pixels m·k + q - 1 (the padded row's m·k + q), zero outside the row; pixel j of tile tx
+        // is then phase j % m at index tx + j / m
+        let w = row.len() as isize;
+        for (q, ph) in phases.chunks_exact_mut(tw + 1).enumerate() {
+            for (k, p) in ph.iter_mut().enumerate() {
+                let x = (m * k + q) as isize - 1;
+                *p = if x >= 0 && x < w { row[x as usize] } else { zero::<T>() };
+            }
+        }
+        let pixel = |j: usize| &phases[(j % m) * (tw + 1) + j / m..][..tw];
+        for (s, dst) in out.chunks_exact_mut(tw).enumerate() {
+            combine(dst, &self.bt[s * a..(s + 1) * a], pixel);
+        }
+    }
+
+    /// `relu?(conv(x, wt) + bias)`, all [n, c, h, w] / [co, c, 3, 3] / [co] row-major.
+    pub(crate) fn forward<T: WithDType>(&self, g: &Conv3x3, x: &[T], wt: &[T], bias: Option<&[T]>, relu: bool) -> Vec<T> {
+        let Conv3x3 { n, c, h, w, co } = *g;
+        let (m, a) = (self.m, self.a());
+        let aa = a * a;
+        let (th, tw) = (h.div_ceil(m), w.div_ceil(m));
+        // blocks of whole tile rows (image i's tile row ty is row i*th + ty)
+        let target = (BLOCK_BYTES / (aa * c.max(co) * std::mem::size_of::<T>())).max(MIN_BLOCK_TILES);
+        let rows_per_block = (target / tw).clamp(1, n * th);
+        // row stride of the transformed tiles, padded so that a channel's rows do not share cache sets
+        let ld = rows_per_block * tw + 16;
+        let u = self.transform_kernels(co, c, wt);
+        let mut v = vec![zero::<T>(); c * aa * ld];
+        let m_stride = co * ld + 16;
+        let mut prods = vec![zero::<T>(); aa * m_stride];
+        let mut y = vec![zero::<T>(); n * co * h * w];
+        let finish = |s: T, b: T| {
+            let t = s + b;
+            if !relu || t > zero::<T>() {
+                t
+            } else {
+                zero::<T>()
+            }
+        };
+        for r0 in (0..n * th).step_by(rows_per_block) {
+            let rows = rows_per_block.min(n * th - r0);
+            let len = rows * tw;
+            // transformed inputs, [c][a²][ld]: channel ci's rows side by side
+            v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| {
+                let mut phases = vec![zero::<T>(); m * (tw + 1)];
+                let mut cc = vec![zero::<T>(); aa * tw];
+                for r in 0..rows {
+                    let (i, ty) = ((r0 + r) / th, (r0 + r) % th);
+                    let plane = &x[(i * c + ci) * h * w..(i * c + ci + 1) * h * w];
+                    for (dr, out) in cc.chunks_exact_mut(a * tw).enumerate() {
+                        let iy = (m * ty + dr) as isize - 1;
+                        let row = (iy >= 0 && iy < h as isize).then(|| &plane[iy as usize * w..(iy as usize + 1) * w]);
+                        self.column_combos(row, tw, &mut phases, out);
+                    }
+                    // the row half of Bᵀ d B: combine the a input rows
+                    for sr in 0..a {
+                        for s in 0..a {
+                            let dst = &mut vc[(sr * a + s) * ld + r * tw..][..tw];
+                            combine(dst, &self.bt[sr * a..(sr + 1) * a], |dr| &cc[(dr * a + s) * tw..][..tw]);
+                        }
+                    }
+                }
+            });
+            // a² products M_ξ [co, len] = U_ξ [co, c] · V_ξ [c, len], one per task
+            prods.par_chunks_mut(m_stride).enumerate().for_each(|(xi, mx)| {
+                // SAFETY: lhs is U_ξ, [co, c] row-major inside `u`; rhs is V_ξ, [c, len] with row stride a²·ld
+                // inside `v`; dst is [co, len] with row stride ld inside this task's own chunk of `prods`.
+                unsafe {
+                    gemm_into(
+                        (co, len, c),
+                        mx.as_mut_ptr(), ld, (false, T::from_f64(1.0)),
+                        u.as_ptr().add(xi * co * c), (1, c),
+                        v.as_ptr().add(xi * ld), (1, aa * ld),
+                        Threads::One,
+                    );
+                }
+            });
+            // outputs: plane (i, o) takes the tile rows of image i in this block
+            let (first, last) = (r0 / th, (r0 + rows - 1) / th);
+            y[first * co * h * w..(last + 1) * co * h * w].par_chunks_mut(h * w).enumerate().for_each(|(j, out)| {
+                let (i, o) = (first + j / co, j % co);
+                let b = bias.map_or(zero::<T>(), |b| b[o]);
+                let mut half = vec![zero::<T>(); m * a * tw];
+                let mut yy = vec![zero::<T>(); m * m * tw];
+                for r in (i * th).max(r0)..((i + 1) * th).min(r0 + rows) {
+                    let ty = r - i * th;
+                    let base = (r - r0) * tw;
+                    let prod = |xi: usize| &prods[xi * m_stride + o * ld + base..][..tw];
+                    // the row half of Aᵀ M A ([m][a] rows over the tiles), then the column half ([m][m])
+                    for dy in 0..m {
+                        for s in 0..a {
+                            let dst = &mut half[(dy * a + s) * tw..][..tw];
+                            combine(dst, &self.at[dy * a..(dy + 1) * a], |r| prod(r * a + s));
+                        }
+                    }
+                    for dy in 0..m {
+                        for dx in 0..m {
+                            let dst = &mut yy[(dy * m + dx) * tw..][..tw];
+                            combine(dst, &self.at[dx * a..(dx + 1) * a], |s| &half[(dy * a + s) * tw..][..tw]);
+                        }
+                    }
+                    for dy in 0..m.min(h - m * ty) {
+                        let dst = &mut out[(m * ty + dy) * w..(m * ty + dy + 1) * w];
+                        for (dx, col) in yy[dy * m * tw..(dy + 1) * m * tw].chunks_exact(tw).enumerate() {
+                            dst.iter_mut().skip(dx).step_by(m).zip(col).for_each(|(d, &v)| *d = finish(v, b));
+                        }
+                    }
+                }
+            });
+        }
+        y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The direct 3×3 sum in f64.
+    fn direct(g: &Conv3x3, x: &[f64], wt: &[f64], bias: &[f64], relu: bool) -> Vec<f64> {
+        let Conv3x3 { n, c, h, w, co } = *g;
+        let mut y = vec![0.0; n * co * h * w];
+        for i in 0..n {
+            for o in 0..co {
+                for r in 0..h {
+                    for s in 0..w {
+                        let mut acc = bias[o];
+                        for ci in 0..c {
+                            for ky in 0..3 {
+                                for kx in 0..3 {
+                                    let (iy, ix) = (r as isize + ky as isize - 1, s as isize + kx as isize - 1);
+                                    if iy >= 0 && iy < h as isize && ix >= 0 && ix < w as isize {
+                                        acc += wt[((o * c + ci) * 3 + ky) * 3 + kx] * x[((i * c + ci) * h + iy as usize) * w + ix as usize];
+                                    }
+                                }
+                            }
+                        }
+                        y[((i * co + o) * h + r) * w + s] = if relu { acc.max(0.0) } else { acc };
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    fn values(len: usize, seed: u64) -> Vec<f64> {
+        let mut state = seed;
+        (0..len)
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_the_direct_sum_on_odd_and_even_maps_and_several_blocks() {
+        // (n, c, h, w, co): odd sizes leave partial edge tiles; the last case has more tiles than one block
+        for (n, c, h, w, co) in [(1, 1, 1, 1, 1), (2, 3, 5, 7, 4), (3, 8, 6, 4, 5), (2, 4, 1, 9, 3), (3, 2, 40, 37, 2)] {
+            let g = Conv3x3 { n, c, h, w, co };
+            let (x, wt, bias) = (values(n * c * h * w, 1), values(co * c * 9, 2), values(co, 3));
+            for relu in [false, true] {
+                let want = direct(&g, &x, &wt, &bias, relu);
+                let got = F2.forward(&g, &x, &wt, Some(&bias), relu);
+                let err = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+                assert!(err < 1e-13, "{n}x{c}x{h}x{w} -> {co}, relu {relu}: f64 error {err}");
+                let (xf, wf, bf): (Vec<f32>, Vec<f32>, Vec<f32>) = (
+                    x.iter().map(|&v| v as f32).collect(),
+                    wt.iter().map(|&v| v as f32).collect(),
+                    bias.iter().map(|&v| v as f32).collect(),
+                );
+                let got = F2.forward(&g, &xf, &wf, Some(&bf), relu);
+                let err = want.iter().zip(&got).map(|(a, &b)| (a - b as f64).abs()).fold(0.0, f64::max);
+                assert!(err < 2e-6 * (c as f64 * 9.0).sqrt(), "{n}x{c}x{h}x{w} -> {co}, relu {relu}: f32 error {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn blocks_smaller_than_an_image_cover_every_tile() {
+        // 1024 channels in f64 -> blocks of 64 tiles (4 tile rows): a 30x30 map has 15 per image, blocks start mid-image
+        let g = Conv3x3 { n: 2, c: 1024, h: 30, w: 30, co: 2 };
+        let (x, wt) = (values(2 * 1024 * 900, 4), values(2 * 1024 * 9, 5));
+        let want = direct(&g, &x, &wt, &[0.0, 0.0], false);
+        let got = F2.forward(&g, &x, &wt, None, false);
+        let err = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(err < 1e-12, "error {err}");
+    }
+}

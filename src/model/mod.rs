@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod camera;
 pub mod dinov2;
 pub mod dpt;
+pub mod gelu;
 pub mod gs_adapter;
 pub mod lifting;
 pub mod net;

@@ -165,8 +165,9 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
 }
 
 
-/// Exact (erf) GELU, parallel over CPU threads; candle's own unary kernel is single-threaded and was
-/// 9-12 % of a ViT block here. Other devices and dtypes use candle's kernel. Differentiable.
+/// Exact (erf) GELU, parallel over CPU threads and vectorised (`gelu.rs`: f64, rounded once); candle's own unary
+/// kernel is single-threaded scalar libm and was 9-12 % of a ViT block here. Other devices and dtypes use
+/// candle's kernel. Differentiable.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
         x.contiguous()?.apply_op1(ParallelGeluErf)
@@ -179,10 +180,6 @@ struct ParallelGeluErf;
 
 /// Elements per rayon task: big enough to amortise scheduling.
 const GELU_CHUNK: usize = 1 << 14;
-
-fn gelu_f32(v: f32) -> f32 {
-    (candle_core::cpu::erf::erf_f32(v * std::f32::consts::FRAC_1_SQRT_2) + 1.0) * 0.5 * v
-}
 
 /// d/dx [x Φ(x)] = Φ(x) + x φ(x)
 fn gelu_grad_f32(v: f32) -> f32 {
@@ -202,7 +199,7 @@ impl candle_core::CustomOp1 for ParallelGeluErf {
         let src = &data[start..end];
         let mut out = vec![0f32; src.len()];
         out.par_chunks_mut(GELU_CHUNK).zip(src.par_chunks(GELU_CHUNK)).for_each(|(o, s)| {
-            o.iter_mut().zip(s).for_each(|(o, &v)| *o = gelu_f32(v));
+            super::gelu::gelu_into(o, s);
         });
         Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
     }
@@ -225,7 +222,10 @@ mod tests {
         let x = Tensor::randn(0f32, 2.0, (3, 40_000), &Device::Cpu).unwrap();
         let ours = gelu_erf(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let theirs = x.gelu_erf().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_eq!(ours, theirs);
+        // candle computes (1 + erf(x/√2)) in f32, which cancels for negative x: absolute agreement only
+        for (a, b) in ours.iter().zip(&theirs) {
+            assert!((a - b).abs() <= 4e-7 * b.abs().max(1.0), "gelu: ours {a}, candle {b}");
+        }
 
         let v = Var::from_tensor(&Tensor::new(&[-2.5f32, -0.7, 0.0, 0.3, 1.9], &Device::Cpu).unwrap()).unwrap();
         let grads = gelu_erf(v.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();

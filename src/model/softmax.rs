@@ -23,7 +23,7 @@ const TAYLOR: [f64; 12] = [
 
 /// e^x in f64 for x in [LO, HI] (NaN stays NaN).
 #[inline(always)]
-fn exp_f64(x: f64) -> f64 {
+pub(crate) fn exp_f64(x: f64) -> f64 {
     let x = if x < LO { LO } else if x > HI { HI } else { x };
     let shifted = x * LOG2E + ROUND;
     let k = shifted - ROUND; // round(x / ln 2)
@@ -81,7 +81,7 @@ unsafe fn softmax_row_avx2(row: &mut [f32], scale: f32) {
 
 /// The widest vector unit this CPU has, looked up once.
 #[cfg(target_arch = "x86_64")]
-fn vector_unit() -> Simd {
+pub(crate) fn vector_unit() -> Simd {
     static DETECTED: std::sync::OnceLock<Simd> = std::sync::OnceLock::new();
     *DETECTED.get_or_init(|| {
         if is_x86_feature_detected!("avx512f") {
@@ -95,7 +95,7 @@ fn vector_unit() -> Simd {
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
-enum Simd {
+pub(crate) enum Simd {
     Avx512,
     Avx2,
     Baseline,

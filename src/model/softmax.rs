@@ -47,7 +47,13 @@ const LANES: usize = 16;
 #[inline(always)]
 fn softmax_row_body(row: &mut [f32], scale: f32) {
     // the same f32 max and shift as the composed softmax; exp and the sum in f64
-    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * scale;
+    // `for` loops throughout: `fold` / `for_each` would be separate functions, compiled without the caller's
+    // target features
+    let mut max = f32::NEG_INFINITY;
+    for &x in row.iter() {
+        max = max.max(x);
+    }
+    let max = max * scale;
     let mut acc = [0f64; LANES];
     let mut chunks = row.chunks_exact_mut(LANES);
     for chunk in &mut chunks {
@@ -64,7 +70,9 @@ fn softmax_row_body(row: &mut [f32], scale: f32) {
         sum += e;
     }
     let inv = (1.0 / sum) as f32;
-    row.iter_mut().for_each(|x| *x *= inv);
+    for x in row.iter_mut() {
+        *x *= inv;
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -160,7 +168,13 @@ mod tests {
         for len in [1, 7, 8, 9, 257, 1542] {
             let row: Vec<f32> = (0..len).map(|_| next()).collect();
             let scale = 0.125f32;
-            let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * scale;
+            // `for` loops throughout: `fold` / `for_each` would be separate functions, compiled without the caller's
+    // target features
+    let mut max = f32::NEG_INFINITY;
+    for &x in row.iter() {
+        max = max.max(x);
+    }
+    let max = max * scale;
             let e: Vec<f64> = row.iter().map(|&x| ((x * scale - max) as f64).exp()).collect();
             let sum: f64 = e.iter().sum();
             let mut paths = vec![row.clone(); 2];

@@ -63,11 +63,16 @@ fn combine<'a, T: WithDType>(dst: &mut [T], coef: &[f64], src: impl Fn(usize) ->
             continue;
         }
         let (s, cf) = (src(j), T::from_f64(cf));
+        // `for` loops, not `for_each`, so that they are inlined into (and widened for) the AVX2 caller
         if first {
-            dst.iter_mut().zip(s).for_each(|(d, &v)| *d = v * cf);
+            for (d, &v) in dst.iter_mut().zip(s) {
+                *d = v * cf;
+            }
             first = false;
         } else {
-            dst.iter_mut().zip(s).for_each(|(d, &v)| *d += v * cf);
+            for (d, &v) in dst.iter_mut().zip(s) {
+                *d += v * cf;
+            }
         }
     }
     if first {
@@ -105,6 +110,7 @@ impl Tiling {
     /// The column half of `Bᵀ d B` for one input row (`None`: a padding row) and every tile of a tile row:
     /// `out` = [a][tw], entry (s, tx) combining the row's pixels m·tx - 1 ..= m·tx + m. `phases` is scratch of
     /// m·(tw+1).
+    #[inline(always)]
     fn column_combos<T: WithDType>(&self, row: Option<&[T]>, tw: usize, phases: &mut [T], out: &mut [T]) {
         let Some(row) = row else {
             out.fill(zero::<T>());
@@ -129,9 +135,8 @@ impl Tiling {
     /// `relu?(conv(x, wt) + bias)`, all [n, c, h, w] / [co, c, 3, 3] / [co] row-major.
     pub(crate) fn forward<T: WithDType>(&self, g: &Conv3x3, x: &[T], wt: &[T], bias: Option<&[T]>, relu: bool) -> Vec<T> {
         let Conv3x3 { n, c, h, w, co } = *g;
-        let (m, a) = (self.m, self.a());
-        let aa = a * a;
-        let (th, tw) = (h.div_ceil(m), w.div_ceil(m));
+        let aa = self.a() * self.a();
+        let (th, tw) = (h.div_ceil(self.m), w.div_ceil(self.m));
         // blocks of whole tile rows (image i's tile row ty is row i*th + ty)
         let target = (BLOCK_BYTES / (aa * c.max(co) * std::mem::size_of::<T>())).max(MIN_BLOCK_TILES);
         let rows_per_block = (target / tw).clamp(1, n * th);
@@ -142,36 +147,16 @@ impl Tiling {
         let m_stride = co * ld + 16;
         let mut prods = vec![zero::<T>(); aa * m_stride];
         let mut y = vec![zero::<T>(); n * co * h * w];
-        let finish = |s: T, b: T| {
-            let t = s + b;
-            if !relu || t > zero::<T>() {
-                t
-            } else {
-                zero::<T>()
-            }
-        };
         for r0 in (0..n * th).step_by(rows_per_block) {
-            let rows = rows_per_block.min(n * th - r0);
-            let len = rows * tw;
+            let block = Block { g: *g, th, tw, ld, m_stride, r0, rows: rows_per_block.min(n * th - r0) };
+            let len = block.rows * tw;
             // transformed inputs, [c][a²][ld]: channel ci's rows side by side
             v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| {
-                let mut phases = vec![zero::<T>(); m * (tw + 1)];
-                let mut cc = vec![zero::<T>(); aa * tw];
-                for r in 0..rows {
-                    let (i, ty) = ((r0 + r) / th, (r0 + r) % th);
-                    let plane = &x[(i * c + ci) * h * w..(i * c + ci + 1) * h * w];
-                    for (dr, out) in cc.chunks_exact_mut(a * tw).enumerate() {
-                        let iy = (m * ty + dr) as isize - 1;
-                        let row = (iy >= 0 && iy < h as isize).then(|| &plane[iy as usize * w..(iy as usize + 1) * w]);
-                        self.column_combos(row, tw, &mut phases, out);
-                    }
-                    // the row half of Bᵀ d B: combine the a input rows
-                    for sr in 0..a {
-                        for s in 0..a {
-                            let dst = &mut vc[(sr * a + s) * ld + r * tw..][..tw];
-                            combine(dst, &self.bt[sr * a..(sr + 1) * a], |dr| &cc[(dr * a + s) * tw..][..tw]);
-                        }
-                    }
+                if has_avx2() {
+                    // SAFETY: the CPU has AVX2
+                    unsafe { self.transform_channel_avx2(&block, x, ci, vc) }
+                } else {
+                    self.transform_channel(&block, x, ci, vc)
                 }
             });
             // a² products M_ξ [co, len] = U_ξ [co, c] · V_ξ [c, len], one per task
@@ -189,40 +174,116 @@ impl Tiling {
                 }
             });
             // outputs: plane (i, o) takes the tile rows of image i in this block
-            let (first, last) = (r0 / th, (r0 + rows - 1) / th);
+            let (first, last) = (r0 / th, (r0 + block.rows - 1) / th);
             y[first * co * h * w..(last + 1) * co * h * w].par_chunks_mut(h * w).enumerate().for_each(|(j, out)| {
                 let (i, o) = (first + j / co, j % co);
                 let b = bias.map_or(zero::<T>(), |b| b[o]);
-                let mut half = vec![zero::<T>(); m * a * tw];
-                let mut yy = vec![zero::<T>(); m * m * tw];
-                for r in (i * th).max(r0)..((i + 1) * th).min(r0 + rows) {
-                    let ty = r - i * th;
-                    let base = (r - r0) * tw;
-                    let prod = |xi: usize| &prods[xi * m_stride + o * ld + base..][..tw];
-                    // the row half of Aᵀ M A ([m][a] rows over the tiles), then the column half ([m][m])
-                    for dy in 0..m {
-                        for s in 0..a {
-                            let dst = &mut half[(dy * a + s) * tw..][..tw];
-                            combine(dst, &self.at[dy * a..(dy + 1) * a], |r| prod(r * a + s));
-                        }
-                    }
-                    for dy in 0..m {
-                        for dx in 0..m {
-                            let dst = &mut yy[(dy * m + dx) * tw..][..tw];
-                            combine(dst, &self.at[dx * a..(dx + 1) * a], |s| &half[(dy * a + s) * tw..][..tw]);
-                        }
-                    }
-                    for dy in 0..m.min(h - m * ty) {
-                        let dst = &mut out[(m * ty + dy) * w..(m * ty + dy + 1) * w];
-                        for (dx, col) in yy[dy * m * tw..(dy + 1) * m * tw].chunks_exact(tw).enumerate() {
-                            dst.iter_mut().skip(dx).step_by(m).zip(col).for_each(|(d, &v)| *d = finish(v, b));
-                        }
-                    }
+                if has_avx2() {
+                    // SAFETY: the CPU has AVX2
+                    unsafe { self.finish_plane_avx2(&block, &prods, (i, o), b, relu, out) }
+                } else {
+                    self.finish_plane(&block, &prods, (i, o), b, relu, out)
                 }
             });
         }
         y
     }
+
+    /// The transformed tiles of input channel `ci` for the block's tile rows, into `vc` = [a²][ld].
+    #[inline(always)]
+    fn transform_channel<T: WithDType>(&self, blk: &Block, x: &[T], ci: usize, vc: &mut [T]) {
+        let (m, a, tw, ld) = (self.m, self.a(), blk.tw, blk.ld);
+        let Conv3x3 { c, h, w, .. } = blk.g;
+        let mut phases = vec![zero::<T>(); m * (tw + 1)];
+        let mut cc = vec![zero::<T>(); a * a * tw];
+        for r in 0..blk.rows {
+            let (i, ty) = ((blk.r0 + r) / blk.th, (blk.r0 + r) % blk.th);
+            let plane = &x[(i * c + ci) * h * w..(i * c + ci + 1) * h * w];
+            for (dr, out) in cc.chunks_exact_mut(a * tw).enumerate() {
+                let iy = (m * ty + dr) as isize - 1;
+                let row = (iy >= 0 && iy < h as isize).then(|| &plane[iy as usize * w..(iy as usize + 1) * w]);
+                self.column_combos(row, tw, &mut phases, out);
+            }
+            // the row half of Bᵀ d B: combine the a input rows
+            for sr in 0..a {
+                for s in 0..a {
+                    let dst = &mut vc[(sr * a + s) * ld + r * tw..][..tw];
+                    combine(dst, &self.bt[sr * a..(sr + 1) * a], |dr| &cc[(dr * a + s) * tw..][..tw]);
+                }
+            }
+        }
+    }
+
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    unsafe fn transform_channel_avx2<T: WithDType>(&self, blk: &Block, x: &[T], ci: usize, vc: &mut [T]) {
+        self.transform_channel(blk, x, ci, vc)
+    }
+
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    unsafe fn finish_plane_avx2<T: WithDType>(&self, blk: &Block, prods: &[T], at: (usize, usize), b: T, relu: bool, out: &mut [T]) {
+        self.finish_plane(blk, prods, at, b, relu, out)
+    }
+
+    /// Output plane `(i, o)`'s rows in this block: `Aᵀ M A` of its tiles' products, plus bias, ReLU'd if asked.
+    #[inline(always)]
+    fn finish_plane<T: WithDType>(&self, blk: &Block, prods: &[T], (i, o): (usize, usize), b: T, relu: bool, out: &mut [T]) {
+        let (m, a, th, tw, ld) = (self.m, self.a(), blk.th, blk.tw, blk.ld);
+        let Conv3x3 { h, w, .. } = blk.g;
+        let mut half = vec![zero::<T>(); m * a * tw];
+        let mut yy = vec![zero::<T>(); m * m * tw];
+        for r in (i * th).max(blk.r0)..((i + 1) * th).min(blk.r0 + blk.rows) {
+            let ty = r - i * th;
+            let base = (r - blk.r0) * tw;
+            let prod = |xi: usize| &prods[xi * blk.m_stride + o * ld + base..][..tw];
+            // the row half of Aᵀ M A ([m][a] rows over the tiles), then the column half ([m][m])
+            for dy in 0..m {
+                for s in 0..a {
+                    let dst = &mut half[(dy * a + s) * tw..][..tw];
+                    combine(dst, &self.at[dy * a..(dy + 1) * a], |r| prod(r * a + s));
+                }
+            }
+            for dy in 0..m {
+                for dx in 0..m {
+                    let dst = &mut yy[(dy * m + dx) * tw..][..tw];
+                    combine(dst, &self.at[dx * a..(dx + 1) * a], |s| &half[(dy * a + s) * tw..][..tw]);
+                }
+            }
+            for dy in 0..m.min(h - m * ty) {
+                let dst = &mut out[(m * ty + dy) * w..(m * ty + dy + 1) * w];
+                for (dx, col) in yy[dy * m * tw..(dy + 1) * m * tw].chunks_exact(tw).enumerate() {
+                    for (d, &v) in dst.iter_mut().skip(dx).step_by(m).zip(col) {
+                        let t = v + b;
+                        *d = if !relu || t > zero::<T>() { t } else { zero::<T>() };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One block of tile rows of a [`Tiling::forward`]: rows `r0 .. r0 + rows` of the batch's `n·th` tile rows.
+struct Block {
+    g: Conv3x3,
+    th: usize,
+    tw: usize,
+    /// row stride of the transformed tiles and of the products
+    ld: usize,
+    /// stride between the products of two ξ
+    m_stride: usize,
+    r0: usize,
+    rows: usize,
+}
+
+/// Whether the CPU has AVX2, looked up once. The transforms are plain loops that the compiler widens in the
+/// `_avx2` copies; additions and multiplications are never contracted, so both copies give the same bits.
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *AVX2.get_or_init(|| is_x86_feature_detected!("avx2"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
 }
 
 #[cfg(test)]
@@ -298,5 +359,27 @@ mod tests {
         let got = F2.forward(&g, &x, &wt, None, false);
         let err = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
         assert!(err < 1e-12, "error {err}");
+    }
+
+    #[test]
+    fn the_avx2_transforms_give_the_same_bits_as_the_plain_ones() {
+        if !has_avx2() {
+            return; // nothing to compare on this CPU
+        }
+        let g = Conv3x3 { n: 2, c: 3, h: 9, w: 13, co: 2 };
+        let (th, tw) = (5, 7);
+        let blk = Block { g, th, tw, ld: 2 * th * tw + 16, m_stride: 2 * (2 * th * tw + 16) + 16, r0: 0, rows: 2 * th };
+        let x: Vec<f32> = values(2 * 3 * 9 * 13, 6).iter().map(|&v| v as f32).collect();
+        let (mut plain, mut avx2) = (vec![0f32; 16 * blk.ld], vec![0f32; 16 * blk.ld]);
+        F2.transform_channel(&blk, &x, 1, &mut plain);
+        // SAFETY: checked above
+        unsafe { F2.transform_channel_avx2(&blk, &x, 1, &mut avx2) };
+        assert!(plain.iter().zip(&avx2).all(|(a, b)| a.to_bits() == b.to_bits()), "input transforms differ");
+        let prods: Vec<f32> = values(16 * blk.m_stride, 7).iter().map(|&v| v as f32).collect();
+        let (mut plain, mut avx2) = (vec![0f32; 9 * 13], vec![0f32; 9 * 13]);
+        F2.finish_plane(&blk, &prods, (1, 1), 0.25, true, &mut plain);
+        // SAFETY: checked above
+        unsafe { F2.finish_plane_avx2(&blk, &prods, (1, 1), 0.25, true, &mut avx2) };
+        assert!(plain.iter().zip(&avx2).all(|(a, b)| a.to_bits() == b.to_bits()), "output transforms differ");
     }
 }

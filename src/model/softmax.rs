@@ -168,13 +168,7 @@ mod tests {
         for len in [1, 7, 8, 9, 257, 1542] {
             let row: Vec<f32> = (0..len).map(|_| next()).collect();
             let scale = 0.125f32;
-            // `for` loops throughout: `fold` / `for_each` would be separate functions, compiled without the caller's
-    // target features
-    let mut max = f32::NEG_INFINITY;
-    for &x in row.iter() {
-        max = max.max(x);
-    }
-    let max = max * scale;
+            let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * scale;
             let e: Vec<f64> = row.iter().map(|&x| ((x * scale - max) as f64).exp()).collect();
             let sum: f64 = e.iter().sum();
             let mut paths = vec![row.clone(); 2];

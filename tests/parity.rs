@@ -5,7 +5,10 @@
 //! Tolerance: fp32 on both sides; errors are max |ours - ref| / max |ref| per tensor. Measured: backbone
 //! stages <= 1e-6, final outputs and cameras <= 4.3e-6 (exp activations and pose decoding amplify the last-ulp
 //! differences of matmul accumulation order). The bounds below are 10x tighter than the 1e-4 for
-//! features and leave ~7x headroom over what we measure.
+//! features and leave ~7x headroom over what we measure. The one exception is the Gaussians' rotations: they are
+//! raw quaternions divided by their norm (short ones in this tiny random model) and then rotated by the
+//! predicted camera, which amplifies the same differences about tenfold (2.7e-5 with a correctly rounded softmax
+//! exp, 3.2e-5 with the one-ulp f32 exp the CPU attention uses); their bound is 5e-5, half the 1e-4.
 //!
 //! `NODRIFT3R_TEST_DEVICE=cuda` runs the networks on a GPU (a `--features cuda` build; `common::test_device`),
 //! with every bound 10x wider there (`common::device_tol`; TF32 off). Host-side geometry stays on the CPU.
@@ -28,6 +31,10 @@ fn feature_tol() -> f32 {
 }
 fn output_tol() -> f32 {
     common::device_tol(3e-5)
+}
+/// See the module comment: normalising short quaternions amplifies the last-ulp differences.
+fn rotation_tol() -> f32 {
+    common::device_tol(5e-5)
 }
 
 fn load(variant: &str) -> (Da3Model, Trace) {
@@ -289,6 +296,7 @@ fn gaussians_match_reference() {
         ("harmonics", &g.harmonics),
         ("opacities", &g.opacities),
     ] {
-        assert_close(name, ours, &reference.get(&format!("gs_small.gs.{name}")).unwrap(), output_tol());
+        let tol = if name == "rotations" { rotation_tol() } else { output_tol() };
+        assert_close(name, ours, &reference.get(&format!("gs_small.gs.{name}")).unwrap(), tol);
     }
 }

@@ -2,13 +2,13 @@
 //!
 //! `Φ(x) = ½ erfc(-x/√2)` with `erfc(a) = t · exp(-a² + P(t))`, `t = 1 / (1 + a/2)` for `a = |x|/√2 ≤ 10`
 //! (Numerical Recipes' form; P of degree 14 fitted here to `ln(erfc(a) e^{a²} / t)` by least squares against
-//! 40-digit mpmath values: relative error of erfc < 2e-11 on the whole range) and `exp` from the softmax
-//! module (relative error < 2e-14). Working from erfc on both sides avoids the cancellation of `1 + erf(x/√2)`
+//! 40-digit mpmath values: relative error of erfc < 2e-11 on the whole range) and `vecmath::exp_f64`
+//! (relative error < 2e-14). Working from erfc on both sides avoids the cancellation of `1 + erf(x/√2)`
 //! for negative x, so the result is the correctly rounded GELU except within ~1e-10 of a rounding midpoint.
 //! Branch-free, it vectorises (AVX-512 or AVX2 picked at run time, the same bits on every path): 5.0 ns per
 //! element on one AVX2 core here (AMD EPYC, Zen 3) against 23 ns for the scalar libm `erff` formula it replaced.
 
-use super::softmax::exp_f64;
+use super::vecmath::exp_f64;
 
 /// P(t), lowest degree first.
 #[rustfmt::skip]
@@ -63,7 +63,7 @@ unsafe fn gelu_avx2(out: &mut [f32], src: &[f32]) {
 pub fn gelu_into(out: &mut [f32], src: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        use super::softmax::{vector_unit, Simd};
+        use super::vecmath::{vector_unit, Simd};
         match vector_unit() {
             // SAFETY: the CPU has the feature (detected at run time)
             Simd::Avx512 => return unsafe { gelu_avx512(out, src) },

@@ -19,6 +19,7 @@ pub mod rgc;
 pub mod rgc_init;
 pub mod rope;
 pub mod softmax;
+pub mod vecmath;
 pub mod winograd;
 
 /// Named intermediate tensors, recorded on request for parity tests and debugging.

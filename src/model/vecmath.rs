@@ -1,0 +1,144 @@
+//! Branch-free elementwise math that vectorises (the compiler widens the loops that call it inside the
+//! `#[target_feature]` copies of softmax and GELU), and the CPU's widest vector unit. No operation is contracted
+//! into an FMA, so scalar and vector paths give the same bits.
+
+const LOG2E: f64 = std::f64::consts::LOG2_E;
+const LN2: f64 = std::f64::consts::LN_2;
+/// 1.5 * 2^52: adding and subtracting it rounds an f64 of magnitude < 2^51 to the nearest integer
+const ROUND: f64 = 6_755_399_441_055_744.0;
+/// e^x is 0 in f32 below -104 (e^-104 < half the smallest subnormal) and infinite above 89
+const LO: f64 = -104.0;
+const HI: f64 = 89.0;
+
+/// 1/n! for n = 11 down to 0
+const TAYLOR: [f64; 12] = [
+    1.0 / 39_916_800.0, 1.0 / 3_628_800.0, 1.0 / 362_880.0, 1.0 / 40_320.0, 1.0 / 5_040.0, 1.0 / 720.0,
+    1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0,
+];
+
+/// e^x in f64 for x in [LO, HI] (NaN stays NaN): range reduction by ln 2, degree-11 Taylor polynomial, relative
+/// error < 2e-14, so rounded once to f32 it is the correctly rounded value almost always.
+#[inline(always)]
+pub(crate) fn exp_f64(x: f64) -> f64 {
+    let x = if x < LO { LO } else if x > HI { HI } else { x };
+    let shifted = x * LOG2E + ROUND;
+    let k = shifted - ROUND; // round(x / ln 2)
+    let r = x - k * LN2; // |r| <= ln2 / 2; k * LN2 is exact to ~1e-16 relative for |k| < 2^8
+    // Taylor series to r^11 (the remainder r^12/12! < 1e-14 on |r| <= 0.347), in Estrin's form: a dependency
+    // chain of 5 steps instead of Horner's 11, which left the vector units waiting
+    let c = |n: usize| TAYLOR[11 - n];
+    let (r2, r4) = (r * r, r * r * (r * r));
+    let q0 = (c(0) + c(1) * r) + (c(2) + c(3) * r) * r2;
+    let q1 = (c(4) + c(5) * r) + (c(6) + c(7) * r) * r2;
+    let q2 = (c(8) + c(9) * r) + (c(10) + c(11) * r) * r2;
+    let p = (q0 + q1 * r4) + q2 * (r4 * r4);
+    // 2^k from the low bits of `shifted` (which hold k as a two's-complement integer)
+    let k_int = shifted.to_bits().wrapping_sub(ROUND.to_bits()) as i64;
+    p * f64::from_bits(((k_int + 1023) as u64) << 52)
+}
+
+/// e^x in f32: Cephes' two-constant reduction by ln 2 (k·C1 exact), a degree-7 Taylor polynomial on |r| <= ln2/2
+/// (remainder < 1e-8 relative), 2^k from the exponent bits. Within one ulp of the correctly rounded value (off by
+/// one on 0.8 % of arguments, unbiased: tested); 0 below -87.3, where e^x is subnormal.
+#[inline(always)]
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    const C1: f32 = 0.693_359_375;
+    const C2: f32 = -2.121_944_4e-4;
+    const ROUND_F: f32 = 12_582_912.0;
+    let xc = if x < -87.3 { -87.3 } else if x > 88.7 { 88.7 } else { x };
+    let shifted = xc * std::f32::consts::LOG2_E + ROUND_F;
+    let k = shifted - ROUND_F;
+    let r = (xc - k * C1) - k * C2;
+    let r2 = r * r;
+    let q = 0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))));
+    let p = 1.0 + (r + r2 * q);
+    let k_int = shifted.to_bits() as i32 - ROUND_F.to_bits() as i32;
+    let e = p * f32::from_bits(((k_int + 127) as u32) << 23);
+    if x < -87.3 { 0.0 } else { e }
+}
+
+/// The widest vector unit this CPU has, looked up once.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn vector_unit() -> Simd {
+    static DETECTED: std::sync::OnceLock<Simd> = std::sync::OnceLock::new();
+    *DETECTED.get_or_init(|| {
+        if is_x86_feature_detected!("avx512f") {
+            Simd::Avx512
+        } else if is_x86_feature_detected!("avx2") {
+            Simd::Avx2
+        } else {
+            Simd::Baseline
+        }
+    })
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum Simd {
+    Avx512,
+    Avx2,
+    Baseline,
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// ulp distance between two finite f32 of the same sign
+    fn ulps(a: f32, b: f32) -> u32 {
+        (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs() as u32
+    }
+
+    #[test]
+    fn exp_f32_is_within_one_ulp_and_unbiased() {
+        let mut worst = 0;
+        let mut off = 0usize;
+        let mut n = 0usize;
+        let mut bias = 0i64;
+        let negatives = (0x8000_0000u32..=(-87f32).to_bits()).step_by(97).map(f32::from_bits);
+        let positives = (0..=88f32.to_bits()).step_by(97).map(f32::from_bits);
+        for x in negatives.chain(positives) {
+            let ours = exp_f32(x);
+            let exact = (x as f64).exp() as f32;
+            let d = ulps(ours, exact);
+            worst = worst.max(d);
+            off += (d != 0) as usize;
+            bias += ours.to_bits() as i64 - exact.to_bits() as i64;
+            n += 1;
+        }
+        eprintln!("exp_f32: {n} arguments, {off} differ from the rounded f64 exp (max {worst} ulp, net {bias} ulp)");
+        assert!(worst <= 1, "exp_f32: {worst} ulps from the rounded f64 exp");
+        assert!(off * 100 < n, "exp_f32: {off} of {n} off by one");
+        assert!(bias.unsigned_abs() as usize * 10 < off, "exp_f32: biased ({bias} ulp net over {off})");
+        assert_eq!(exp_f32(-1000.0), 0.0);
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert!(exp_f32(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn exp_is_correctly_rounded_against_f64_libm() {
+        // every 997th f32 in [-104, 89] (by bit pattern: all magnitudes alike), plus the edges
+        let mut worst = 0;
+        let mut off = 0usize;
+        let mut n = 0usize;
+        let mut libm_off = 0usize;
+        let negatives = (0x8000_0000u32..=(-104f32).to_bits()).step_by(997).map(f32::from_bits);
+        let positives = (0..=89f32.to_bits()).step_by(997).map(f32::from_bits);
+        for x in negatives.chain(positives).chain([0.0, -0.0, -104.0, 88.7, -87.3, -103.2]) {
+            let ours = exp_f64(x as f64) as f32;
+            let exact = (x as f64).exp() as f32;
+            let d = ulps(ours, exact);
+            worst = worst.max(d);
+            off += (d != 0) as usize;
+            libm_off += (ours != x.exp()) as usize;
+            n += 1;
+        }
+        eprintln!("exp: {n} arguments, {off} differ from the rounded f64 exp, {libm_off} from f32::exp (max {worst} ulp)");
+        assert!(worst <= 1, "exp: {worst} ulps from the rounded f64 exp");
+        assert!(off * 100_000 < n, "exp: {off} of {n} differ from the rounded f64 exp");
+        assert_eq!(exp_f64(-1000.0) as f32, 0.0);
+        assert_eq!(exp_f64(1000.0) as f32, f32::INFINITY);
+        assert!(exp_f64(f64::NAN).is_nan());
+    }
+
+}

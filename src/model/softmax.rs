@@ -33,9 +33,11 @@ fn softmax_row_body(row: &mut [f32], scale: f32) {
     let mut acc = [0f64; LANES];
     let mut chunks = row.chunks_exact_mut(LANES);
     for chunk in &mut chunks {
-        for (x, a) in chunk.iter_mut().zip(acc.iter_mut()) {
-            let e = exp_f32(*x * scale - max);
-            *x = e;
+        // two loops: the exp at full f32 width, then the widening sum (one fused loop ran at half width)
+        for x in chunk.iter_mut() {
+            *x = exp_f32(*x * scale - max);
+        }
+        for (&e, a) in chunk.iter().zip(acc.iter_mut()) {
             *a += e as f64;
         }
     }

@@ -129,7 +129,8 @@ fn glb_holds_the_points_and_frusta_in_gltf_axes() {
         let mut axis: Vec<f32> = xyz.iter().map(|p| p[k]).collect();
         axis.sort_by(f32::total_cmp);
         assert!(axis[n / 2].abs() < 1e-3 * (axis[n - 1] - axis[0]), "axis {k} median {}", axis[n / 2]);
-        assert_eq!((acc["min"][k].as_f64().unwrap(), acc["max"][k].as_f64().unwrap()), (axis[0] as f64, axis[n - 1] as f64));
+        // compared as the f32 they are: serde_json (no float_roundtrip) may read the JSON decimal one f64 ulp off
+        assert_eq!((acc["min"][k].as_f64().unwrap() as f32, acc["max"][k].as_f64().unwrap() as f32), (axis[0], axis[n - 1]));
     }
     // 8 segments per camera from its centre; the first camera looks down -Z
     let (lines, m) = accessor(&doc, bin, prim(1)["attributes"]["POSITION"].as_u64().unwrap() as usize);

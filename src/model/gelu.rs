@@ -8,7 +8,7 @@
 //! Branch-free, it vectorises (AVX-512 or AVX2 picked at run time, the same bits on every path): 5.0 ns per
 //! element on one AVX2 core here (AMD EPYC, Zen 3) against 23 ns for the scalar libm `erff` formula it replaced.
 
-use super::vecmath::exp_f64;
+use super::vecmath::{exp_f64, widest_vector_unit};
 
 /// P(t), lowest degree first.
 #[rustfmt::skip]
@@ -47,31 +47,9 @@ fn gelu_body(out: &mut [f32], src: &[f32]) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn gelu_avx512(out: &mut [f32], src: &[f32]) {
-    gelu_body(out, src)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn gelu_avx2(out: &mut [f32], src: &[f32]) {
-    gelu_body(out, src)
-}
-
-/// `out[i] = gelu(src[i])` (equal lengths).
-pub fn gelu_into(out: &mut [f32], src: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use super::vecmath::{vector_unit, Simd};
-        match vector_unit() {
-            // SAFETY: the CPU has the feature (detected at run time)
-            Simd::Avx512 => return unsafe { gelu_avx512(out, src) },
-            Simd::Avx2 => return unsafe { gelu_avx2(out, src) },
-            Simd::Baseline => {}
-        }
-    }
-    gelu_body(out, src)
+widest_vector_unit! {
+    /// `out[i] = gelu(src[i])` (equal lengths).
+    pub fn gelu_into(out: &mut [f32], src: &[f32]) => gelu_body
 }
 
 #[cfg(test)]

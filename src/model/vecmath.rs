@@ -79,6 +79,36 @@ pub(crate) enum Simd {
     Baseline,
 }
 
+/// `$vis fn $name(args)` running `$body(args)` compiled for the widest vector unit the CPU has (AVX-512, AVX2,
+/// else the baseline): `$body` is `#[inline(always)]` plain loops that the compiler widens in each copy.
+macro_rules! widest_vector_unit {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                use $crate::model::vecmath::{vector_unit, Simd};
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                match vector_unit() {
+                    // SAFETY: the CPU has the feature (detected at run time)
+                    Simd::Avx512 => return unsafe { avx512($($arg),*) },
+                    Simd::Avx2 => return unsafe { avx2($($arg),*) },
+                    Simd::Baseline => {}
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+pub(crate) use widest_vector_unit;
+
 
 #[cfg(test)]
 mod tests {

@@ -6,7 +6,7 @@
 //!
 //! Only F(2×2, 3×3) is used (2.25× fewer multiply-adds than the direct sum, transform coefficients 0, ±1, ±½):
 //! F(4×4, 3×3) (4× fewer) was tried and moved the parity fixtures' Gaussian rotations to 5.2e-5, past their
-//! 3e-5 bound, and its larger transforms made it no faster here.
+//! bound (3e-5 then, 5e-5 now), and its larger transforms made it no faster here.
 //!
 //! The transforms run over whole rows of tiles: each input row is split into its m phases (pixels m·k + q),
 //! so that every combination is one contiguous, vectorisable loop over the tiles of the row.

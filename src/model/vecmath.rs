@@ -109,7 +109,6 @@ macro_rules! widest_vector_unit {
 }
 pub(crate) use widest_vector_unit;
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -119,15 +118,19 @@ mod tests {
         (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs() as u32
     }
 
+    /// Every `step`-th f32 of [lo, 0] and [0, hi] by bit pattern (all magnitudes alike).
+    fn sweep(lo: f32, hi: f32, step: usize) -> impl Iterator<Item = f32> {
+        let negatives = (0x8000_0000u32..=lo.to_bits()).step_by(step).map(f32::from_bits);
+        negatives.chain((0..=hi.to_bits()).step_by(step).map(f32::from_bits))
+    }
+
     #[test]
     fn exp_f32_is_within_one_ulp_and_unbiased() {
         let mut worst = 0;
         let mut off = 0usize;
         let mut n = 0usize;
         let mut bias = 0i64;
-        let negatives = (0x8000_0000u32..=(-87f32).to_bits()).step_by(97).map(f32::from_bits);
-        let positives = (0..=88f32.to_bits()).step_by(97).map(f32::from_bits);
-        for x in negatives.chain(positives) {
+        for x in sweep(-87.0, 88.0, 97) {
             let ours = exp_f32(x);
             let exact = (x as f64).exp() as f32;
             let d = ulps(ours, exact);
@@ -152,9 +155,7 @@ mod tests {
         let mut off = 0usize;
         let mut n = 0usize;
         let mut libm_off = 0usize;
-        let negatives = (0x8000_0000u32..=(-104f32).to_bits()).step_by(997).map(f32::from_bits);
-        let positives = (0..=89f32.to_bits()).step_by(997).map(f32::from_bits);
-        for x in negatives.chain(positives).chain([0.0, -0.0, -104.0, 88.7, -87.3, -103.2]) {
+        for x in sweep(-104.0, 89.0, 997).chain([0.0, -0.0, -104.0, 88.7, -87.3, -103.2]) {
             let ours = exp_f64(x as f64) as f32;
             let exact = (x as f64).exp() as f32;
             let d = ulps(ours, exact);

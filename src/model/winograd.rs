@@ -364,7 +364,8 @@ mod tests {
     #[test]
     fn the_avx2_transforms_give_the_same_bits_as_the_plain_ones() {
         if !has_avx2() {
-            return; // nothing to compare on this CPU
+            eprintln!("no AVX2 on this CPU: only the plain transforms exist here, nothing to compare");
+            return;
         }
         let g = Conv3x3 { n: 2, c: 3, h: 9, w: 13, co: 2 };
         let (th, tw) = (5, 7);

@@ -8,6 +8,7 @@
 //! - `geometry`   — poses, quaternions, the ray->pose solver, depth->points
 //! - `export`     — npz / cameras.json / ply writers
 //! - `view`       — the local web viewer (`nodrift3r view`)
+//! - `hugepages`  — the binary's allocator (large blocks on transparent huge pages)
 pub mod model;
 pub mod config;
 pub mod weights;
@@ -18,6 +19,7 @@ pub mod inputs;
 pub mod prediction;
 pub mod progress;
 pub mod bench;
+pub mod hugepages;
 pub mod pipeline;
 pub mod render;
 pub mod train;

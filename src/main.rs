@@ -9,6 +9,9 @@ use nodrift3r::inputs::{video::Sampling, InputOptions};
 use nodrift3r::pipeline::{ComputeDevice, Engine, ReconstructOptions};
 use nodrift3r::weights::DEFAULT_MODEL;
 
+#[global_allocator]
+static ALLOCATOR: nodrift3r::hugepages::HugePageAlloc = nodrift3r::hugepages::HugePageAlloc;
+
 #[derive(Parser)]
 #[command(name = "nodrift3r", version, about = "Pose-free feed-forward 3D reconstruction (Depth Anything 3 on candle)")]
 struct Cli {

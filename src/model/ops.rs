@@ -97,6 +97,8 @@ impl Module for Linear {
                 bail!("linear: cannot read the {n}x{k} weight for bf16");
             }
             x2.contiguous()?.apply_op1_no_bwd(&Bf16Linear { weight: weight.as_slice(), n, k })?.broadcast_add(&self.bias)?
+        } else if untracked_cpu_f32(&[&x2, &self.weight, &self.bias]) {
+            x2.contiguous()?.apply_op3_no_bwd(&self.weight.contiguous()?, &self.bias.contiguous()?, &F32Linear)?
         } else {
             x2.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?
         };
@@ -118,6 +120,33 @@ pub(crate) fn bf16_product(ts: &[&Tensor]) -> bool {
 
 fn untracked_cpu_f32(ts: &[&Tensor]) -> bool {
     ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
+}
+
+/// `x[m, k] · weightᵀ + bias` in f32 through [`blas::gemm_into`]: its bands of rows keep both cores busy (candle's
+/// matmul splits one product and reached 1.4x one core's speed on two), and the product accumulates onto the bias
+/// rows (torch's addmm), which saves a pass and a fresh buffer the size of the output.
+struct F32Linear;
+
+impl CustomOp3 for F32Linear {
+    fn name(&self) -> &'static str {
+        "f32-linear"
+    }
+
+    fn cpu_fwd(&self, sx: &CpuStorage, lx: &Layout, sw: &CpuStorage, lw: &Layout, sb: &CpuStorage, lb: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_slice::<f32>(sx, lx, "linear")?;
+        let (w, bias) = (contiguous_slice::<f32>(sw, lw, "linear")?, contiguous_slice::<f32>(sb, lb, "linear")?);
+        let ((m, k), (n, kw)) = (lx.shape().dims2()?, lw.shape().dims2()?);
+        if k != kw || bias.len() != n {
+            bail!("linear: input has {k} features, the weight {kw}x{n}, the bias {}", bias.len());
+        }
+        let mut y = vec![0f32; m * n];
+        y.par_chunks_mut(n).for_each(|row| row.copy_from_slice(bias));
+        // SAFETY: x is [m, k] row-major, the weight [n, k] row-major read transposed, y is [m, n].
+        unsafe {
+            gemm_into((m, n, k), y.as_mut_ptr(), n, (true, 1.0), x.as_ptr(), (1, k), w.as_ptr(), (k, 1), Threads::All);
+        }
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
 }
 
 /// `x[m, k] · weightᵀ` with a bf16 copy of the [n, k] weight (x rounded to bf16, f32 accumulation).

@@ -12,6 +12,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
+use super::attention_avx2;
 use super::blas::{gemm_bf16_into, gemm_into, to_bf16, Threads};
 use super::ops::softmax_last;
 use super::softmax::softmax_row;
@@ -28,7 +29,8 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Resul
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     if fast {
         let bf16 = crate::model::ops::bf16_product(&[&q, &k, &v]);
-        q.apply_op3_no_bwd(&k, &v, &CpuAttention { bf16 })
+        let kernel = !bf16 && attention_avx2::available(q.dim(3)?) && !gemm_forced();
+        q.apply_op3_no_bwd(&k, &v, &CpuAttention { bf16, kernel })
     } else if q.track_op() || k.track_op() || v.track_op() {
         q.apply_op3(&k, &v, RecomputedAttention)
     } else {
@@ -62,7 +64,8 @@ impl CustomOp3 for RecomputedAttention {
 
     fn cpu_fwd(&self, q: &CpuStorage, lq: &Layout, k: &CpuStorage, lk: &Layout, v: &CpuStorage, lv: &Layout) -> Result<(CpuStorage, Shape)> {
         if matches!(q, CpuStorage::F32(_)) {
-            return CpuAttention { bf16: false }.cpu_fwd(q, lq, k, lk, v, lv);
+            let kernel = attention_avx2::available(lq.shape().dims()[3]) && !gemm_forced();
+            return CpuAttention { bf16: false, kernel }.cpu_fwd(q, lq, k, lk, v, lv);
         }
         let out = chunked_attention(&storage_tensor(q, lq)?, &storage_tensor(k, lk)?, &storage_tensor(v, lv)?)?;
         let (storage, layout) = out.storage_and_layout();
@@ -121,9 +124,17 @@ fn chunked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// Pair-parallel attention on the CPU; `bf16`: both products with bf16 operands (f32 scores and softmax).
+/// `NODRIFT3R_ATTENTION=gemm` keeps the products on `gemm` where the AVX2 kernel would run (for comparisons).
+fn gemm_forced() -> bool {
+    static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FORCED.get_or_init(|| std::env::var("NODRIFT3R_ATTENTION").is_ok_and(|v| v == "gemm"))
+}
+
+/// Pair-parallel attention on the CPU; `bf16`: both products with bf16 operands (f32 scores and softmax);
+/// `kernel`: f32 through the blocked AVX2 kernel (`attention_avx2`, which the caller checked), else through `gemm`.
 struct CpuAttention {
     bf16: bool,
+    kernel: bool,
 }
 
 impl CustomOp3 for CpuAttention {
@@ -151,6 +162,13 @@ impl CustomOp3 for CpuAttention {
         let nk = lk.shape().dims()[2];
         let scale = 1.0 / (d as f32).sqrt();
         let mut out = vec![0f32; b * h * n * d];
+        if self.kernel {
+            out.par_chunks_mut(n * d).enumerate().for_each_init(attention_avx2::Scratch::default, |scratch, (pair, out_pair)| {
+                let (qo, ko) = (pair * n * d, pair * nk * d);
+                attention_avx2::attend(&q[qo..qo + n * d], &k[ko..ko + nk * d], &v[ko..ko + nk * d], (n, nk, d), scale, out_pair, scratch);
+            });
+            return Ok((CpuStorage::F32(out), Shape::from((b, h, n, d))));
+        }
         let (qb, kb, vb) = if self.bf16 { (to_bf16(&q), to_bf16(&k), to_bf16(&v)) } else { Default::default() };
         let failed = std::sync::atomic::AtomicBool::new(false);
         out.par_chunks_mut(n * d).enumerate().for_each(|(pair, out_pair)| {
@@ -219,17 +237,49 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    fn max_difference(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
     #[test]
     fn cpu_attention_matches_the_generic_formulation() {
         let dev = Device::Cpu;
-        for (b, h, n, nk) in [(2, 3, 300, 300), (1, 2, 5, 513), (3, 1, 257, 257)] {
-            let q = Tensor::randn(0f32, 1.0, (b, h, n, 64), &dev).unwrap();
-            let k = Tensor::randn(0f32, 1.0, (b, h, nk, 64), &dev).unwrap();
-            let v = Tensor::randn(0f32, 1.0, (b, h, nk, 64), &dev).unwrap();
-            let fast = scaled_dot_product_attention(&q, &k, &v).unwrap();
+        // odd key counts (partial key tiles and blocks), query counts off the 6-row tiles and 48-row blocks,
+        // every head size the kernel takes and one it does not (40: gemm only)
+        for (b, h, n, nk, d) in [
+            (2, 3, 300, 300, 64), (1, 2, 5, 513, 64), (3, 1, 257, 257, 64), (1, 1, 1, 1, 64), (1, 2, 49, 1000, 32),
+            (1, 1, 13, 70, 128), (2, 1, 40, 41, 40),
+        ] {
+            let q = Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap();
+            let k = Tensor::randn(0f32, 1.0, (b, h, nk, d), &dev).unwrap();
+            let v = Tensor::randn(0f32, 1.0, (b, h, nk, d), &dev).unwrap();
             let slow = chunked_attention(&q, &k, &v).unwrap();
-            let diff = (fast - slow).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(diff < 1e-5, "max difference {diff} for {b}x{h}x{n}x{nk}");
+            let mut paths = vec![("gemm", false)];
+            if attention_avx2::available(d) {
+                paths.push(("avx2 kernel", true));
+            } else {
+                eprintln!("{b}x{h}x{n}x{nk}x{d}: no AVX2 kernel for this CPU or head size, gemm path only");
+            }
+            for (name, kernel) in paths {
+                let fast = q.apply_op3_no_bwd(&k, &v, &CpuAttention { bf16: false, kernel }).unwrap();
+                let diff = max_difference(&fast, &slow);
+                assert!(diff < 1e-5, "{name}: max difference {diff} for {b}x{h}x{n}x{nk}x{d}");
+            }
+            // the public entry picks one of them
+            let diff = max_difference(&scaled_dot_product_attention(&q, &k, &v).unwrap(), &slow);
+            assert!(diff < 1e-5, "max difference {diff} for {b}x{h}x{n}x{nk}x{d}");
         }
+    }
+
+    #[test]
+    fn cpu_attention_kernel_runs_on_avx2_machines() {
+        // on x86-64 machines with AVX2 + FMA (every CI and development machine so far) the kernel must be the one
+        // taken for DA3's 64-channel heads; elsewhere say so
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            assert!(attention_avx2::available(64) && !attention_avx2::available(40));
+            return;
+        }
+        eprintln!("this CPU has no AVX2 + FMA: the CPU attention runs on gemm");
     }
 }

@@ -13,6 +13,17 @@ const LANES: usize = 16;
 
 #[inline(always)]
 fn softmax_row_body(row: &mut [f32], scale: f32) {
+    let mut inv = 0.0;
+    exp_row_body(row, scale, &mut inv);
+    for x in row.iter_mut() {
+        *x *= inv;
+    }
+}
+
+/// `row <- exp(row * scale - max)`, `inv_sum <- 1 / sum` (f64 sum, rounded once): the softmax without its last
+/// pass, for callers that scale their products' rows instead.
+#[inline(always)]
+fn exp_row_body(row: &mut [f32], scale: f32, inv_sum: &mut f32) {
     // the same f32 max and shift as the composed softmax; exp and the sum in f64
     // `for` loops throughout: `fold` / `for_each` would be separate functions, compiled without the caller's
     // target features
@@ -47,10 +58,7 @@ fn softmax_row_body(row: &mut [f32], scale: f32) {
         *x = e;
         sum += e as f64;
     }
-    let inv = (1.0 / sum) as f32;
-    for x in row.iter_mut() {
-        *x *= inv;
-    }
+    *inv_sum = (1.0 / sum) as f32;
 }
 
 widest_vector_unit! {
@@ -58,6 +66,11 @@ widest_vector_unit! {
     /// contracted). Attention of 16 heads over 1542 tokens (2 threads, AMD EPYC Zen 3): 105 ms with it, 175 ms
     /// with the f64 exp it replaced.
     pub fn softmax_row(row: &mut [f32], scale: f32) => softmax_row_body
+}
+
+widest_vector_unit! {
+    /// The unnormalised softmax: `row <- exp(row * scale - max(row * scale))`, `inv_sum <- 1 / sum(row)`.
+    pub fn exp_row(row: &mut [f32], scale: f32, inv_sum: &mut f32) => exp_row_body
 }
 
 #[cfg(test)]

@@ -1,6 +1,6 @@
 //! Branch-free elementwise math that vectorises (the compiler widens the loops that call it inside the
 //! `#[target_feature]` copies of softmax and GELU), and the CPU's widest vector unit. No operation is contracted
-//! into an FMA, so scalar and vector paths give the same bits.
+//! into an FMA behind our back (fused steps are explicit `mul_add`s), so scalar and vector paths give the same bits.
 
 const LOG2E: f64 = std::f64::consts::LOG2_E;
 const LN2: f64 = std::f64::consts::LN_2;
@@ -39,19 +39,25 @@ pub(crate) fn exp_f64(x: f64) -> f64 {
 
 /// e^x in f32: Cephes' two-constant reduction by ln 2 (k·C1 exact), a degree-7 Taylor polynomial on |r| <= ln2/2
 /// (remainder < 1e-8 relative), 2^k from the exponent bits. Within one ulp of the correctly rounded value (off by
-/// one on 0.8 % of arguments, unbiased: tested); 0 below -87.3, where e^x is subnormal.
+/// one on 0.8 % of arguments, unbiased: tested); 0 below -87.3, where e^x is subnormal. Its steps are explicit
+/// fused multiply-adds (exact by definition, so every path still gives the same bits): one instruction each on
+/// FMA vector units, a libm call on x86-64 CPUs older than AVX2 (correct, slower).
 #[inline(always)]
 pub(crate) fn exp_f32(x: f32) -> f32 {
     const C1: f32 = 0.693_359_375;
     const C2: f32 = -2.121_944_4e-4;
     const ROUND_F: f32 = 12_582_912.0;
     let xc = if x < -87.3 { -87.3 } else if x > 88.7 { 88.7 } else { x };
-    let shifted = xc * std::f32::consts::LOG2_E + ROUND_F;
+    let shifted = xc.mul_add(std::f32::consts::LOG2_E, ROUND_F);
     let k = shifted - ROUND_F;
-    let r = (xc - k * C1) - k * C2;
+    let r = (-k).mul_add(C2, (-k).mul_add(C1, xc));
     let r2 = r * r;
-    let q = 0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))));
-    let p = 1.0 + (r + r2 * q);
+    let q = r.mul_add(1.0 / 5040.0, 1.0 / 720.0);
+    let q = r.mul_add(q, 1.0 / 120.0);
+    let q = r.mul_add(q, 1.0 / 24.0);
+    let q = r.mul_add(q, 1.0 / 6.0);
+    let q = r.mul_add(q, 0.5);
+    let p = 1.0 + r2.mul_add(q, r);
     let k_int = shifted.to_bits() as i32 - ROUND_F.to_bits() as i32;
     let e = p * f32::from_bits(((k_int + 127) as u32) << 23);
     if x < -87.3 { 0.0 } else { e }
@@ -62,9 +68,9 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
 pub(crate) fn vector_unit() -> Simd {
     static DETECTED: std::sync::OnceLock<Simd> = std::sync::OnceLock::new();
     *DETECTED.get_or_init(|| {
-        if is_x86_feature_detected!("avx512f") {
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
             Simd::Avx512
-        } else if is_x86_feature_detected!("avx2") {
+        } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
             Simd::Avx2
         } else {
             Simd::Baseline
@@ -79,7 +85,7 @@ pub(crate) enum Simd {
     Baseline,
 }
 
-/// `$vis fn $name(args)` running `$body(args)` compiled for the widest vector unit the CPU has (AVX-512, AVX2,
+/// `$vis fn $name(args)` running `$body(args)` compiled for the widest vector unit the CPU has (AVX-512, AVX2, both with FMA,
 /// else the baseline): `$body` is `#[inline(always)]` plain loops that the compiler widens in each copy.
 macro_rules! widest_vector_unit {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
@@ -88,11 +94,11 @@ macro_rules! widest_vector_unit {
             #[cfg(target_arch = "x86_64")]
             {
                 use $crate::model::vecmath::{vector_unit, Simd};
-                #[target_feature(enable = "avx512f")]
+                #[target_feature(enable = "avx512f,fma")]
                 unsafe fn avx512($($arg: $ty),*) {
                     $body($($arg),*)
                 }
-                #[target_feature(enable = "avx2")]
+                #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) {
                     $body($($arg),*)
                 }

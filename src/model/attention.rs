@@ -1,10 +1,11 @@
 //! Scaled dot-product attention, softmax(q kᵀ/√d) v over [batch, heads, tokens, head_dim].
 //!
 //! Queries are processed in chunks, so a global block over many views never holds its full score matrix:
-//! memory grows linearly with the number of views. On the CPU (f32, no gradient) each (batch, head) pair
-//! runs as single-threaded gemm calls with the softmax done in place, and pairs run in parallel: candle's
-//! batched matmul parallelises inside each small product instead, which left local attention (96 products
-//! of 257x64x257 for DA3-LARGE at 6 views) far below the gemm's throughput.
+//! memory grows linearly with the number of views. On the CPU (f32, no gradient) pairs of (batch, head) run in
+//! parallel, each on one thread: through the blocked kernel of `attention_avx2` where the CPU has AVX2 + FMA,
+//! else as single-threaded gemm calls with the softmax done in place. candle's batched matmul parallelises inside
+//! each small product instead, which left local attention (96 products of 257x64x257 for DA3-LARGE at 6 views) far
+//! below the gemm's throughput.
 //!
 //! Tracked inputs go through `RecomputedAttention`: its backward recomputes the scores chunk by chunk instead of
 //! keeping them, so a training step's memory grows linearly with the number of views (a global block over S views

@@ -14,13 +14,10 @@ use std::arch::x86_64::*;
 
 use super::softmax::exp_row;
 
-/// Query rows and keys of one score tile (12 accumulators of 8 lanes).
+/// Query rows of a register tile, and its columns: keys of a score tile, output channels of a P·V tile.
 const TILE_ROWS: usize = 6;
 const TILE_KEYS: usize = 16;
-/// Query rows and output columns of one P·V tile (12 accumulators; with the two rows of V and the broadcast
-/// that is 15 of the 16 vector registers: wider tiles spilled to the stack).
-const PV_ROWS: usize = 6;
-const PV_COLS: usize = 16;
+const PV_COLS: usize = TILE_KEYS;
 /// Keys per cache block: 64 keys of 64 channels are 16 KiB of K (or V), half of L1.
 const BLOCK_KEYS: usize = 64;
 /// Query rows whose scores are kept at once.
@@ -105,10 +102,10 @@ unsafe fn attend_avx2(q: &[f32], k: &[f32], v: &[f32], (n, nk, d): (usize, usize
         }
         for kb in (0..nk).step_by(BLOCK_KEYS) {
             let kend = (kb + BLOCK_KEYS).min(nk);
-            for r in (0..tile_rows).step_by(PV_ROWS) {
+            for r in (0..tile_rows).step_by(TILE_ROWS) {
                 for c in (0..d).step_by(PV_COLS) {
                     value_tile(
-                        scores.as_ptr().add(r * padded_keys), padded_keys, v.as_ptr().add(c), d, (kb, kend),
+                        scores.as_ptr().add(r * padded_keys), padded_keys, v.as_ptr().add(c), d, kb..kend,
                         outputs.as_mut_ptr().add(r * d + c), d, kb == 0,
                     );
                 }
@@ -123,52 +120,54 @@ unsafe fn attend_avx2(q: &[f32], k: &[f32], v: &[f32], (n, nk, d): (usize, usize
     }
 }
 
+/// `acc[6 rows][16] += Σ_{i in range} a[r·a_stride + i] · b[i·b_stride .. +16]`: the register tile of both products
+/// (scores: a = queries, b = a packed key tile; outputs: a = weights, b = rows of V). 12 accumulators, two loads of
+/// b and one broadcast: 15 of the 16 vector registers (a 3x32 tile spilled to the stack).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_6x16(a: *const f32, a_stride: usize, b: *const f32, b_stride: usize, range: std::ops::Range<usize>, acc: &mut [__m256; 2 * TILE_ROWS]) {
+    for i in range {
+        let b0 = _mm256_loadu_ps(b.add(i * b_stride));
+        let b1 = _mm256_loadu_ps(b.add(i * b_stride + 8));
+        for r in 0..TILE_ROWS {
+            let x = _mm256_broadcast_ss(&*a.add(r * a_stride + i));
+            acc[2 * r] = _mm256_fmadd_ps(x, b0, acc[2 * r]);
+            acc[2 * r + 1] = _mm256_fmadd_ps(x, b1, acc[2 * r + 1]);
+        }
+    }
+}
+
 /// `s[6, 16] = scale · q[6, d] · tileᵀ` for one packed tile of 16 keys ([d][16]); `s` rows `s_stride` apart.
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn score_tile(q: *const f32, tile: *const f32, d: usize, s: *mut f32, s_stride: usize, scale: f32) {
     let mut acc = [_mm256_setzero_ps(); 2 * TILE_ROWS];
-    for c in 0..d {
-        let k0 = _mm256_loadu_ps(tile.add(c * TILE_KEYS));
-        let k1 = _mm256_loadu_ps(tile.add(c * TILE_KEYS + 8));
-        for r in 0..TILE_ROWS {
-            let x = _mm256_broadcast_ss(&*q.add(r * d + c));
-            acc[2 * r] = _mm256_fmadd_ps(x, k0, acc[2 * r]);
-            acc[2 * r + 1] = _mm256_fmadd_ps(x, k1, acc[2 * r + 1]);
-        }
-    }
+    tile_6x16(q, d, tile, TILE_KEYS, 0..d, &mut acc);
     let scale = _mm256_set1_ps(scale);
-    for r in 0..TILE_ROWS {
-        _mm256_storeu_ps(s.add(r * s_stride), _mm256_mul_ps(acc[2 * r], scale));
-        _mm256_storeu_ps(s.add(r * s_stride + 8), _mm256_mul_ps(acc[2 * r + 1], scale));
+    for (r, pair) in acc.chunks_exact(2).enumerate() {
+        _mm256_storeu_ps(s.add(r * s_stride), _mm256_mul_ps(pair[0], scale));
+        _mm256_storeu_ps(s.add(r * s_stride + 8), _mm256_mul_ps(pair[1], scale));
     }
 }
 
-/// `o[6, 16] (+)= p[6, j0..j1] · v[j0..j1, 16]`: starts from zero when `first`, else from `o`.
+/// `o[6, 16] (+)= p[6, keys] · v[keys, 16]`: starts from zero when `first`, else from `o`.
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn value_tile(p: *const f32, p_stride: usize, v: *const f32, v_stride: usize, (j0, j1): (usize, usize), o: *mut f32, o_stride: usize, first: bool) {
-    let mut acc = [_mm256_setzero_ps(); 2 * PV_ROWS];
+unsafe fn value_tile(p: *const f32, p_stride: usize, v: *const f32, v_stride: usize, keys: std::ops::Range<usize>, o: *mut f32, o_stride: usize, first: bool) {
+    let mut acc = [_mm256_setzero_ps(); 2 * TILE_ROWS];
     if !first {
-        for r in 0..PV_ROWS {
-            acc[2 * r] = _mm256_loadu_ps(o.add(r * o_stride));
-            acc[2 * r + 1] = _mm256_loadu_ps(o.add(r * o_stride + 8));
+        for (r, pair) in acc.chunks_exact_mut(2).enumerate() {
+            pair[0] = _mm256_loadu_ps(o.add(r * o_stride));
+            pair[1] = _mm256_loadu_ps(o.add(r * o_stride + 8));
         }
     }
-    for j in j0..j1 {
-        let v0 = _mm256_loadu_ps(v.add(j * v_stride));
-        let v1 = _mm256_loadu_ps(v.add(j * v_stride + 8));
-        for r in 0..PV_ROWS {
-            let x = _mm256_broadcast_ss(&*p.add(r * p_stride + j));
-            acc[2 * r] = _mm256_fmadd_ps(x, v0, acc[2 * r]);
-            acc[2 * r + 1] = _mm256_fmadd_ps(x, v1, acc[2 * r + 1]);
-        }
-    }
-    for r in 0..PV_ROWS {
-        _mm256_storeu_ps(o.add(r * o_stride), acc[2 * r]);
-        _mm256_storeu_ps(o.add(r * o_stride + 8), acc[2 * r + 1]);
+    tile_6x16(p, p_stride, v, v_stride, keys, &mut acc);
+    for (r, pair) in acc.chunks_exact(2).enumerate() {
+        _mm256_storeu_ps(o.add(r * o_stride), pair[0]);
+        _mm256_storeu_ps(o.add(r * o_stride + 8), pair[1]);
     }
 }

@@ -26,13 +26,14 @@ const A_MAX: f64 = 10.0;
 fn gelu_f64(x: f32) -> f32 {
     let x = x as f64;
     let a = x.abs() * std::f64::consts::FRAC_1_SQRT_2;
-    let t = 1.0 / (1.0 + 0.5 * a);
-    // Estrin's scheme: a dependency chain of 5 steps instead of Horner's 14
+    let t = 1.0 / a.mul_add(0.5, 1.0);
+    // Estrin's scheme: a dependency chain of 5 steps instead of Horner's 14; explicit FMAs (exact, so every
+    // path gives the same bits)
     let (t2, t4) = (t * t, t * t * (t * t));
-    let e = |i: usize| P[2 * i] + P[2 * i + 1] * t;
-    let (q0, q1, q2, q3) = (e(0) + e(1) * t2, e(2) + e(3) * t2, e(4) + e(5) * t2, e(6) + P[14] * t2);
-    let p = (q0 + q1 * t4) + (q2 + q3 * t4) * (t4 * t4);
-    let erfc = if a > A_MAX { 0.0 } else { t * exp_f64(-a * a + p) };
+    let e = |i: usize| P[2 * i + 1].mul_add(t, P[2 * i]);
+    let (q0, q1, q2, q3) = (e(1).mul_add(t2, e(0)), e(3).mul_add(t2, e(2)), e(5).mul_add(t2, e(4)), P[14].mul_add(t2, e(6)));
+    let p = q3.mul_add(t4, q2).mul_add(t4 * t4, q1.mul_add(t4, q0));
+    let erfc = if a > A_MAX { 0.0 } else { t * exp_f64((-a).mul_add(a, p)) };
     let half_tail = 0.5 * erfc; // Φ(-|x|)
     let cdf = if x >= 0.0 { 1.0 - half_tail } else { half_tail };
     (x * cdf) as f32

@@ -21,17 +21,18 @@ const TAYLOR: [f64; 12] = [
 #[inline(always)]
 pub(crate) fn exp_f64(x: f64) -> f64 {
     let x = if x < LO { LO } else if x > HI { HI } else { x };
-    let shifted = x * LOG2E + ROUND;
+    let shifted = x.mul_add(LOG2E, ROUND);
     let k = shifted - ROUND; // round(x / ln 2)
-    let r = x - k * LN2; // |r| <= ln2 / 2; k * LN2 is exact to ~1e-16 relative for |k| < 2^8
+    let r = (-k).mul_add(LN2, x); // |r| <= ln2 / 2; k * LN2 is exact to ~1e-16 relative for |k| < 2^8
     // Taylor series to r^11 (the remainder r^12/12! < 1e-14 on |r| <= 0.347), in Estrin's form: a dependency
-    // chain of 5 steps instead of Horner's 11, which left the vector units waiting
+    // chain of 5 steps instead of Horner's 11, which left the vector units waiting; explicit FMAs
     let c = |n: usize| TAYLOR[11 - n];
     let (r2, r4) = (r * r, r * r * (r * r));
-    let q0 = (c(0) + c(1) * r) + (c(2) + c(3) * r) * r2;
-    let q1 = (c(4) + c(5) * r) + (c(6) + c(7) * r) * r2;
-    let q2 = (c(8) + c(9) * r) + (c(10) + c(11) * r) * r2;
-    let p = (q0 + q1 * r4) + q2 * (r4 * r4);
+    let pair = |n: usize| c(n + 1).mul_add(r, c(n));
+    let q0 = pair(2).mul_add(r2, pair(0));
+    let q1 = pair(6).mul_add(r2, pair(4));
+    let q2 = pair(10).mul_add(r2, pair(8));
+    let p = q2.mul_add(r4 * r4, q1.mul_add(r4, q0));
     // 2^k from the low bits of `shifted` (which hold k as a two's-complement integer)
     let k_int = shifted.to_bits().wrapping_sub(ROUND.to_bits()) as i64;
     p * f64::from_bits(((k_int + 1023) as u64) << 52)

@@ -253,3 +253,55 @@ pub fn write_random_model(preset_name: &str, dir: &std::path::Path, seed: u64) -
     crate::export::write_atomically(&dir.join("config.json"), |tmp| Ok(std::fs::write(tmp, serde_json::to_string_pretty(&config)?)?))?;
     Ok(count)
 }
+
+/// Best-of-`repeats` wall time of `f` (after one warm-up run).
+fn best_of(repeats: usize, mut f: impl FnMut() -> candle_core::Result<Tensor>) -> Result<Duration> {
+    f()?;
+    let mut best = Duration::MAX;
+    for _ in 0..repeats.max(1) {
+        let t = Instant::now();
+        f()?;
+        best = best.min(t.elapsed());
+    }
+    Ok(best)
+}
+
+/// Times the pieces of one backbone block of `preset_name` (random weights, QK-norm on, no RoPE) at `views` views
+/// of `resolution`: the whole block per view and across views, its four linears, GELU, LayerNorm and both
+/// attentions. `scripts/bench_ops_reference.py` runs the same shapes in torch.
+pub fn run_ops(preset_name: &str, views: usize, resolution: usize, repeats: usize) -> Result<Vec<(&'static str, Duration)>> {
+    use crate::model::attention::scaled_dot_product_attention;
+    use crate::model::block::{Block, BlockOptions};
+    use crate::model::ops::{gelu_erf, linear, LayerNorm};
+    use candle_core::Module;
+    let cfg = match preset(preset_name)? {
+        crate::config::ModelConfig::Single(net) => net.backbone,
+        crate::config::ModelConfig::Nested { anyview, .. } => anyview.backbone,
+    };
+    let dev = Device::Cpu;
+    let (d, heads, hidden) = (cfg.embed_dim, cfg.num_heads, cfg.ffn_hidden());
+    let vb = RandomWeights::new(0, 0.02).var_builder(&dev);
+    let o = BlockOptions { dim: d, num_heads: heads, ffn: cfg.ffn, ffn_hidden: hidden, norm_eps: 1e-6, qk_norm: true };
+    let block = Block::new(vb.pp("block"), &o)?;
+    let (qkv, proj) = (linear(vb.pp("qkv"), d, 3 * d)?, linear(vb.pp("proj"), d, d)?);
+    let (fc1, fc2) = (linear(vb.pp("fc1"), d, hidden)?, linear(vb.pp("fc2"), hidden, d)?);
+    let norm = LayerNorm::new(vb.pp("norm"), d, 1e-6)?;
+    let tokens = 1 + (resolution / 14).pow(2);
+    let x = Tensor::randn(0f32, 1.0, (views, tokens, d), &dev)?;
+    let joint = x.reshape((1, views * tokens, d))?;
+    let h = Tensor::randn(0f32, 1.0, (views, tokens, hidden), &dev)?;
+    let q = Tensor::randn(0f32, 1.0, (views, heads, tokens, d / heads), &dev)?;
+    let q_joint = q.reshape((1, heads, views * tokens, d / heads))?.contiguous()?;
+    Ok(vec![
+        ("block per view", best_of(repeats, || block.forward(&x, None))?),
+        ("block across views", best_of(repeats, || block.forward(&joint, None))?),
+        ("qkv", best_of(repeats, || qkv.forward(&x))?),
+        ("proj", best_of(repeats, || proj.forward(&x))?),
+        ("fc1", best_of(repeats, || fc1.forward(&x))?),
+        ("fc2", best_of(repeats, || fc2.forward(&h))?),
+        ("gelu", best_of(repeats, || gelu_erf(&h))?),
+        ("layernorm", best_of(repeats, || norm.forward(&x))?),
+        ("attention per view", best_of(repeats, || scaled_dot_product_attention(&q, &q, &q))?),
+        ("attention across views", best_of(repeats, || scaled_dot_product_attention(&q_joint, &q_joint, &q_joint))?),
+    ])
+}

@@ -470,6 +470,10 @@ struct BenchArgs {
     /// Instead of timing: write the preset with random weights as a model folder (for timing `finetune`).
     #[arg(long)]
     write_model: Option<PathBuf>,
+    /// Time the pieces of one backbone block (linears, GELU, LayerNorm, both attentions) instead of the network;
+    /// `scripts/bench_ops_reference.py` times the same shapes in torch.
+    #[arg(long)]
+    ops: bool,
 }
 
 /// A `--views` comma list of counts.
@@ -489,6 +493,15 @@ fn bench(args: BenchArgs) -> Result<()> {
         let n = nodrift3r::bench::write_random_model(&args.preset, dir, 0)?;
         eprintln!("wrote {} with {n} random parameters", args.preset);
         println!("{}", dir.display());
+        return Ok(());
+    }
+    if args.ops {
+        anyhow::ensure!(device == ComputeDevice::Cpu && !args.train, "--ops times the CPU inference kernels");
+        for &v in &views {
+            for (name, t) in nodrift3r::bench::run_ops(&args.preset, v, args.res, args.repeats)? {
+                println!("{} ops, {v} views: {name:24} {:9.2} ms", args.preset, t.as_secs_f64() * 1e3);
+            }
+        }
         return Ok(());
     }
     if args.train {

@@ -278,3 +278,22 @@ fn known_cameras_condition_the_model_and_are_kept() {
     let o = reconstruct(&[&repo("fixtures/examples")], &tiny_model(), &out2, &["--cameras", cam_file.to_str().unwrap()]);
     assert_clean_failure(&o, &out2, &["view_1", "640x250"]);
 }
+
+#[test]
+fn bench_ops_times_every_piece_of_a_block() {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_nodrift3r"))
+        .args(["bench", "--ops", "--preset", "da3-small", "--views", "2", "--res", "56", "--repeats", "1", "--threads", "1"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    let pieces = ["block per view", "block across views", "qkv", "proj", "fc1", "fc2", "gelu", "layernorm", "attention per view", "attention across views"];
+    let lines: Vec<&str> = out.lines().collect();
+    assert_eq!(lines.len(), pieces.len(), "{out}");
+    for (line, piece) in lines.iter().zip(pieces) {
+        let (head, time) = line.rsplit_once(' ').and_then(|(h, _ms)| h.trim_end().rsplit_once(' ')).expect(line);
+        assert!(head.starts_with("da3-small ops, 2 views: ") && head.contains(piece), "{line}");
+        let ms: f64 = time.parse().unwrap_or_else(|_| panic!("{line}"));
+        assert!(ms > 0.0 && ms.is_finite(), "{line}");
+    }
+}

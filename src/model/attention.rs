@@ -30,8 +30,7 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Resul
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
     if fast {
         let bf16 = crate::model::ops::bf16_product(&[&q, &k, &v]);
-        let kernel = !bf16 && attention_avx2::available(q.dim(3)?) && !gemm_forced();
-        q.apply_op3_no_bwd(&k, &v, &CpuAttention { bf16, kernel })
+        q.apply_op3_no_bwd(&k, &v, &CpuAttention { bf16, kernel: !bf16 && kernel_for(q.dim(3)?) })
     } else if q.track_op() || k.track_op() || v.track_op() {
         q.apply_op3(&k, &v, RecomputedAttention)
     } else {
@@ -65,8 +64,7 @@ impl CustomOp3 for RecomputedAttention {
 
     fn cpu_fwd(&self, q: &CpuStorage, lq: &Layout, k: &CpuStorage, lk: &Layout, v: &CpuStorage, lv: &Layout) -> Result<(CpuStorage, Shape)> {
         if matches!(q, CpuStorage::F32(_)) {
-            let kernel = attention_avx2::available(lq.shape().dims()[3]) && !gemm_forced();
-            return CpuAttention { bf16: false, kernel }.cpu_fwd(q, lq, k, lk, v, lv);
+            return CpuAttention { bf16: false, kernel: kernel_for(lq.shape().dims()[3]) }.cpu_fwd(q, lq, k, lk, v, lv);
         }
         let out = chunked_attention(&storage_tensor(q, lq)?, &storage_tensor(k, lk)?, &storage_tensor(v, lv)?)?;
         let (storage, layout) = out.storage_and_layout();
@@ -125,10 +123,12 @@ fn chunked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// `NODRIFT3R_ATTENTION=gemm` keeps the products on `gemm` where the AVX2 kernel would run (for comparisons).
-fn gemm_forced() -> bool {
+/// Whether f32 heads of `head_dim` channels take the AVX2 kernel: where the CPU runs it, unless
+/// `NODRIFT3R_ATTENTION=gemm` keeps the products on `gemm` (for comparisons).
+fn kernel_for(head_dim: usize) -> bool {
     static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *FORCED.get_or_init(|| std::env::var("NODRIFT3R_ATTENTION").is_ok_and(|v| v == "gemm"))
+    let gemm_forced = *FORCED.get_or_init(|| std::env::var("NODRIFT3R_ATTENTION").is_ok_and(|v| v == "gemm"));
+    attention_avx2::available(head_dim) && !gemm_forced
 }
 
 /// Pair-parallel attention on the CPU; `bf16`: both products with bf16 operands (f32 scores and softmax);

@@ -2,8 +2,8 @@
 //! with a scalar `expf`).
 //!
 //! `exp` is `vecmath::exp_f32` (within one ulp of the correctly rounded value, branch-free, eight lanes per AVX2
-//! vector); the row sum accumulates in f64. It vectorises (AVX-512 or AVX2 picked at run time, SSE2 otherwise; no
-//! contraction into FMAs, so every path gives the same bits). It replaced an f64 `exp` rounded once (the
+//! vector, its fused multiply-adds explicit); the row sum accumulates in f64. It vectorises (AVX-512 or AVX2 with FMA
+//! picked at run time, SSE2 otherwise; nothing is contracted implicitly, so every path gives the same bits). It replaced an f64 `exp` rounded once (the
 //! correctly rounded value), which took 42 % of the attention's time against the products' 47 %.
 
 use super::vecmath::{exp_f32, widest_vector_unit};
@@ -24,7 +24,7 @@ fn softmax_row_body(row: &mut [f32], scale: f32) {
 /// pass, for callers that scale their products' rows instead.
 #[inline(always)]
 fn exp_row_body(row: &mut [f32], scale: f32, inv_sum: &mut f32) {
-    // the same f32 max and shift as the composed softmax; exp and the sum in f64
+    // the same f32 max and shift as the composed softmax; exp in f32, the sum in f64
     // `for` loops throughout: `fold` / `for_each` would be separate functions, compiled without the caller's
     // target features
     // the max in LANES independent lanes (a single running max is a serial chain of scalar compares); like
@@ -96,6 +96,14 @@ mod tests {
             softmax_row_body(&mut paths[1], scale);
             let bits = |v: &Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert!(paths.iter().all(|p| bits(p) == bits(&paths[0])), "len {len}: the vector paths disagree");
+            // the unnormalised form the attention kernel uses, on both paths
+            let (mut vector, mut plain) = (row.clone(), row.clone());
+            let (mut inv_vector, mut inv_plain) = (0.0, 0.0);
+            exp_row(&mut vector, scale, &mut inv_vector);
+            exp_row_body(&mut plain, scale, &mut inv_plain);
+            assert!(bits(&vector) == bits(&plain) && inv_vector == inv_plain, "len {len}: exp_row's paths disagree");
+            let normalised: Vec<f32> = vector.iter().map(|&e| e * inv_vector).collect();
+            assert_eq!(bits(&normalised), bits(&paths[0]), "len {len}: exp_row then scaling is not softmax_row");
             for got in &paths {
                 for (g, e) in got.iter().zip(&e) {
                     let want = (e / sum) as f32;

@@ -131,21 +131,31 @@ mod tests {
         negatives.chain((0..=hi.to_bits()).step_by(step).map(f32::from_bits))
     }
 
+    /// How `exp` compares with the rounded f64 exp over `xs`.
+    struct Agreement {
+        n: usize,
+        /// arguments where they differ, the largest difference (ulp), the signed sum of differences (ulp)
+        off: usize,
+        worst: u32,
+        bias: i64,
+    }
+
+    fn against_rounded_f64_exp(xs: impl Iterator<Item = f32>, exp: impl Fn(f32) -> f32) -> Agreement {
+        let mut a = Agreement { n: 0, off: 0, worst: 0, bias: 0 };
+        for x in xs {
+            let (ours, exact) = (exp(x), (x as f64).exp() as f32);
+            let d = ulps(ours, exact);
+            a.worst = a.worst.max(d);
+            a.off += (d != 0) as usize;
+            a.bias += ours.to_bits() as i64 - exact.to_bits() as i64;
+            a.n += 1;
+        }
+        a
+    }
+
     #[test]
     fn exp_f32_is_within_one_ulp_and_unbiased() {
-        let mut worst = 0;
-        let mut off = 0usize;
-        let mut n = 0usize;
-        let mut bias = 0i64;
-        for x in sweep(-87.0, 88.0, 97) {
-            let ours = exp_f32(x);
-            let exact = (x as f64).exp() as f32;
-            let d = ulps(ours, exact);
-            worst = worst.max(d);
-            off += (d != 0) as usize;
-            bias += ours.to_bits() as i64 - exact.to_bits() as i64;
-            n += 1;
-        }
+        let Agreement { n, off, worst, bias } = against_rounded_f64_exp(sweep(-87.0, 88.0, 97), exp_f32);
         eprintln!("exp_f32: {n} arguments, {off} differ from the rounded f64 exp (max {worst} ulp, net {bias} ulp)");
         assert!(worst <= 1, "exp_f32: {worst} ulps from the rounded f64 exp");
         assert!(off * 100 < n, "exp_f32: {off} of {n} off by one");
@@ -158,19 +168,9 @@ mod tests {
     #[test]
     fn exp_is_correctly_rounded_against_f64_libm() {
         // every 997th f32 in [-104, 89] (by bit pattern: all magnitudes alike), plus the edges
-        let mut worst = 0;
-        let mut off = 0usize;
-        let mut n = 0usize;
-        let mut libm_off = 0usize;
-        for x in sweep(-104.0, 89.0, 997).chain([0.0, -0.0, -104.0, 88.7, -87.3, -103.2]) {
-            let ours = exp_f64(x as f64) as f32;
-            let exact = (x as f64).exp() as f32;
-            let d = ulps(ours, exact);
-            worst = worst.max(d);
-            off += (d != 0) as usize;
-            libm_off += (ours != x.exp()) as usize;
-            n += 1;
-        }
+        let xs = || sweep(-104.0, 89.0, 997).chain([0.0, -0.0, -104.0, 88.7, -87.3, -103.2]);
+        let Agreement { n, off, worst, .. } = against_rounded_f64_exp(xs(), |x| exp_f64(x as f64) as f32);
+        let libm_off = xs().filter(|&x| exp_f64(x as f64) as f32 != x.exp()).count();
         eprintln!("exp: {n} arguments, {off} differ from the rounded f64 exp, {libm_off} from f32::exp (max {worst} ulp)");
         assert!(worst <= 1, "exp: {worst} ulps from the rounded f64 exp");
         assert!(off * 100_000 < n, "exp: {off} of {n} differ from the rounded f64 exp");
@@ -178,5 +178,4 @@ mod tests {
         assert_eq!(exp_f64(1000.0) as f32, f32::INFINITY);
         assert!(exp_f64(f64::NAN).is_nan());
     }
-
 }

@@ -2,42 +2,6 @@
 //! `#[target_feature]` copies of softmax and GELU), and the CPU's widest vector unit. No operation is contracted
 //! into an FMA behind our back (fused steps are explicit `mul_add`s), so scalar and vector paths give the same bits.
 
-const LOG2E: f64 = std::f64::consts::LOG2_E;
-const LN2: f64 = std::f64::consts::LN_2;
-/// 1.5 * 2^52: adding and subtracting it rounds an f64 of magnitude < 2^51 to the nearest integer
-const ROUND: f64 = 6_755_399_441_055_744.0;
-/// e^x is 0 in f32 below -104 (e^-104 < half the smallest subnormal) and infinite above 89
-const LO: f64 = -104.0;
-const HI: f64 = 89.0;
-
-/// 1/n! for n = 11 down to 0
-const TAYLOR: [f64; 12] = [
-    1.0 / 39_916_800.0, 1.0 / 3_628_800.0, 1.0 / 362_880.0, 1.0 / 40_320.0, 1.0 / 5_040.0, 1.0 / 720.0,
-    1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0,
-];
-
-/// e^x in f64 for x in [LO, HI] (NaN stays NaN): range reduction by ln 2, degree-11 Taylor polynomial, relative
-/// error < 2e-14, so rounded once to f32 it is the correctly rounded value almost always.
-#[inline(always)]
-pub(crate) fn exp_f64(x: f64) -> f64 {
-    let x = if x < LO { LO } else if x > HI { HI } else { x };
-    let shifted = x.mul_add(LOG2E, ROUND);
-    let k = shifted - ROUND; // round(x / ln 2)
-    let r = (-k).mul_add(LN2, x); // |r| <= ln2 / 2; k * LN2 is exact to ~1e-16 relative for |k| < 2^8
-    // Taylor series to r^11 (the remainder r^12/12! < 1e-14 on |r| <= 0.347), in Estrin's form: a dependency
-    // chain of 5 steps instead of Horner's 11, which left the vector units waiting; explicit FMAs
-    let c = |n: usize| TAYLOR[11 - n];
-    let (r2, r4) = (r * r, r * r * (r * r));
-    let pair = |n: usize| c(n + 1).mul_add(r, c(n));
-    let q0 = pair(2).mul_add(r2, pair(0));
-    let q1 = pair(6).mul_add(r2, pair(4));
-    let q2 = pair(10).mul_add(r2, pair(8));
-    let p = q2.mul_add(r4 * r4, q1.mul_add(r4, q0));
-    // 2^k from the low bits of `shifted` (which hold k as a two's-complement integer)
-    let k_int = shifted.to_bits().wrapping_sub(ROUND.to_bits()) as i64;
-    p * f64::from_bits(((k_int + 1023) as u64) << 52)
-}
-
 /// e^x in f32: Cephes' two-constant reduction by ln 2 (k·C1 exact), a degree-7 Taylor polynomial on |r| <= ln2/2
 /// (remainder < 1e-8 relative), 2^k from the exponent bits. Within one ulp of the correctly rounded value (off by
 /// one on 0.8 % of arguments, unbiased: tested); 0 below -87.3, where e^x is subnormal. Its steps are explicit
@@ -163,19 +127,5 @@ mod tests {
         assert_eq!(exp_f32(-1000.0), 0.0);
         assert_eq!(exp_f32(0.0), 1.0);
         assert!(exp_f32(f32::NAN).is_nan());
-    }
-
-    #[test]
-    fn exp_is_correctly_rounded_against_f64_libm() {
-        // every 997th f32 in [-104, 89] (by bit pattern: all magnitudes alike), plus the edges
-        let xs = || sweep(-104.0, 89.0, 997).chain([0.0, -0.0, -104.0, 88.7, -87.3, -103.2]);
-        let Agreement { n, off, worst, .. } = against_rounded_f64_exp(xs(), |x| exp_f64(x as f64) as f32);
-        let libm_off = xs().filter(|&x| exp_f64(x as f64) as f32 != x.exp()).count();
-        eprintln!("exp: {n} arguments, {off} differ from the rounded f64 exp, {libm_off} from f32::exp (max {worst} ulp)");
-        assert!(worst <= 1, "exp: {worst} ulps from the rounded f64 exp");
-        assert!(off * 100_000 < n, "exp: {off} of {n} differ from the rounded f64 exp");
-        assert_eq!(exp_f64(-1000.0) as f32, 0.0);
-        assert_eq!(exp_f64(1000.0) as f32, f32::INFINITY);
-        assert!(exp_f64(f64::NAN).is_nan());
     }
 }

@@ -512,8 +512,8 @@ const SHIFTED_GROUP_BYTES: usize = 16 << 20;
 
 /// The Winograd tiling of 3x3 stride-1 convolutions (F(2x2, 3x3)); `NODRIFT3R_CONV3X3=direct` keeps the shifted
 /// products instead (for A/B timings and accuracy comparisons).
-fn winograd() -> Option<Tiling> {
-    static CHOICE: OnceLock<Option<Tiling>> = OnceLock::new();
+fn winograd() -> Option<Tiling<2>> {
+    static CHOICE: OnceLock<Option<Tiling<2>>> = OnceLock::new();
     *CHOICE.get_or_init(|| (std::env::var("NODRIFT3R_CONV3X3").as_deref() != Ok("direct")).then_some(winograd::F2))
 }
 

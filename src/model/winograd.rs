@@ -24,18 +24,17 @@ const BLOCK_BYTES: usize = 8 << 20;
 /// Fewest tiles per block, so that the products keep a wide inner loop even for 1024-channel maps.
 const MIN_BLOCK_TILES: usize = 64;
 
-/// The three matrices of one F(m×m, 3×3): `bt` [a, a], `g` [a, 3], `at` [m, a], row-major, a = m + 2.
+/// The three matrices of one F(M×M, 3×3): `bt` [a, a], `g` [a, 3], `at` [M, a], row-major, a = M + 2. M is a
+/// constant so that the loops over a tile's M pixels unroll and the loops over tiles vectorise.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub(crate) struct Tiling {
-    m: usize,
+pub(crate) struct Tiling<const M: usize> {
     bt: &'static [f64],
     g: &'static [f64],
     at: &'static [f64],
 }
 
 /// F(2×2, 3×3): interpolation points 0, ±1, ∞; every transform coefficient is 0, ±1 or ±½.
-pub(crate) const F2: Tiling = Tiling {
-    m: 2,
+pub(crate) const F2: Tiling<2> = Tiling {
     #[rustfmt::skip]
     bt: &[1., 0., -1., 0.,  0., 1., 1., 0.,  0., -1., 1., 0.,  0., 1., 0., -1.],
     #[rustfmt::skip]
@@ -80,14 +79,13 @@ fn combine<'a, T: WithDType>(dst: &mut [T], coef: &[f64], src: impl Fn(usize) ->
     }
 }
 
-impl Tiling {
-    fn a(&self) -> usize {
-        self.m + 2
-    }
+impl<const M: usize> Tiling<M> {
+    /// Input tile side.
+    const A: usize = M + 2;
 
     /// The kernel transform `G g Gᵀ` of every (output, input) channel pair, as a² [co, c] matrices.
     fn transform_kernels<T: WithDType>(&self, co: usize, c: usize, wt: &[T]) -> Vec<T> {
-        let a = self.a();
+        let a = Self::A;
         let mut u = vec![zero::<T>(); a * a * co * c];
         for (pair, k) in wt.chunks_exact(9).enumerate() {
             // G k: [a, 3], then (G k) Gᵀ: [a, a]
@@ -108,35 +106,41 @@ impl Tiling {
     }
 
     /// The column half of `Bᵀ d B` for one input row (`None`: a padding row) and every tile of a tile row:
-    /// `out` = [a][tw], entry (s, tx) combining the row's pixels m·tx - 1 ..= m·tx + m. `phases` is scratch of
-    /// m·(tw+1).
+    /// `out` = [a][tw], entry (s, tx) combining the row's pixels M·tx - 1 ..= M·tx + M. `phases` is scratch of
+    /// M·(tw+1).
     #[inline(always)]
     fn column_combos<T: WithDType>(&self, row: Option<&[T]>, tw: usize, phases: &mut [T], out: &mut [T]) {
         let Some(row) = row else {
             out.fill(zero::<T>());
             return;
         };
-        let (m, a) = (self.m, self.a());
-        // phase q holds pixels m·k + q - 1 (the padded row's m·k + q), zero outside the row; pixel j of tile tx
-        // is then phase j % m at index tx + j / m
-        let w = row.len() as isize;
+        // phase q holds pixels M·k + q - 1 (the padded row's M·k + q), zero outside the row; pixel j of tile tx is
+        // then phase j % M at index tx + j / M. Each phase is a stride-M copy of the row (no branch per pixel, so
+        // it vectorises)
+        phases.fill(zero::<T>());
         for (q, ph) in phases.chunks_exact_mut(tw + 1).enumerate() {
-            for (k, p) in ph.iter_mut().enumerate() {
-                let x = (m * k + q) as isize - 1;
-                *p = if x >= 0 && x < w { row[x as usize] } else { zero::<T>() };
+            let (dst, src) = if q == 0 { (&mut ph[1..], row.get(M - 1..).unwrap_or(&[])) } else { (&mut ph[..], &row[(q - 1).min(row.len())..]) };
+            let groups = src.chunks_exact(M);
+            let tail = groups.remainder().first();
+            let n = groups.len().min(dst.len());
+            for (d, group) in dst[..n].iter_mut().zip(groups) {
+                *d = group[0];
+            }
+            if let (Some(&v), Some(d)) = (tail, dst.get_mut(n)) {
+                *d = v;
             }
         }
-        let pixel = |j: usize| &phases[(j % m) * (tw + 1) + j / m..][..tw];
+        let pixel = |j: usize| &phases[(j % M) * (tw + 1) + j / M..][..tw];
         for (s, dst) in out.chunks_exact_mut(tw).enumerate() {
-            combine(dst, &self.bt[s * a..(s + 1) * a], pixel);
+            combine(dst, &self.bt[s * Self::A..(s + 1) * Self::A], pixel);
         }
     }
 
     /// `relu?(conv(x, wt) + bias)`, all [n, c, h, w] / [co, c, 3, 3] / [co] row-major.
     pub(crate) fn forward<T: WithDType>(&self, g: &Conv3x3, x: &[T], wt: &[T], bias: Option<&[T]>, relu: bool) -> Vec<T> {
         let Conv3x3 { n, c, h, w, co } = *g;
-        let aa = self.a() * self.a();
-        let (th, tw) = (h.div_ceil(self.m), w.div_ceil(self.m));
+        let aa = Self::A * Self::A;
+        let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
         // blocks of whole tile rows (image i's tile row ty is row i*th + ty)
         let target = (BLOCK_BYTES / (aa * c.max(co) * std::mem::size_of::<T>())).max(MIN_BLOCK_TILES);
         let rows_per_block = (target / tw).clamp(1, n * th);
@@ -192,23 +196,29 @@ impl Tiling {
     /// The transformed tiles of input channel `ci` for the block's tile rows, into `vc` = [a²][ld].
     #[inline(always)]
     fn transform_channel<T: WithDType>(&self, blk: &Block, x: &[T], ci: usize, vc: &mut [T]) {
-        let (m, a, tw, ld) = (self.m, self.a(), blk.tw, blk.ld);
+        let (a, tw, ld) = (Self::A, blk.tw, blk.ld);
         let Conv3x3 { c, h, w, .. } = blk.g;
-        let mut phases = vec![zero::<T>(); m * (tw + 1)];
+        let mut phases = vec![zero::<T>(); M * (tw + 1)];
+        // column combos of the last a input rows, slot (iy + 1) % a; consecutive tile rows share a - M of them
         let mut cc = vec![zero::<T>(); a * a * tw];
+        let mut held: Vec<Option<(usize, isize)>> = vec![None; a];
         for r in 0..blk.rows {
             let (i, ty) = ((blk.r0 + r) / blk.th, (blk.r0 + r) % blk.th);
             let plane = &x[(i * c + ci) * h * w..(i * c + ci + 1) * h * w];
-            for (dr, out) in cc.chunks_exact_mut(a * tw).enumerate() {
-                let iy = (m * ty + dr) as isize - 1;
-                let row = (iy >= 0 && iy < h as isize).then(|| &plane[iy as usize * w..(iy as usize + 1) * w]);
-                self.column_combos(row, tw, &mut phases, out);
+            let slot = |dr: usize| (M * ty + dr) % a;
+            for dr in 0..a {
+                let iy = (M * ty + dr) as isize - 1;
+                if held[slot(dr)] != Some((i, iy)) {
+                    let row = (iy >= 0 && iy < h as isize).then(|| &plane[iy as usize * w..(iy as usize + 1) * w]);
+                    self.column_combos(row, tw, &mut phases, &mut cc[slot(dr) * a * tw..][..a * tw]);
+                    held[slot(dr)] = Some((i, iy));
+                }
             }
             // the row half of Bᵀ d B: combine the a input rows
             for sr in 0..a {
                 for s in 0..a {
                     let dst = &mut vc[(sr * a + s) * ld + r * tw..][..tw];
-                    combine(dst, &self.bt[sr * a..(sr + 1) * a], |dr| &cc[(dr * a + s) * tw..][..tw]);
+                    combine(dst, &self.bt[sr * a..(sr + 1) * a], |dr| &cc[(slot(dr) * a + s) * tw..][..tw]);
                 }
             }
         }
@@ -227,7 +237,7 @@ impl Tiling {
     /// Output plane `(i, o)`'s rows in this block: `Aᵀ M A` of its tiles' products, plus bias, ReLU'd if asked.
     #[inline(always)]
     fn finish_plane<T: WithDType>(&self, blk: &Block, prods: &[T], (i, o): (usize, usize), b: T, relu: bool, out: &mut [T]) {
-        let (m, a, th, tw, ld) = (self.m, self.a(), blk.th, blk.tw, blk.ld);
+        let (m, a, th, tw, ld) = (M, Self::A, blk.th, blk.tw, blk.ld);
         let Conv3x3 { h, w, .. } = blk.g;
         let mut half = vec![zero::<T>(); m * a * tw];
         let mut yy = vec![zero::<T>(); m * m * tw];
@@ -248,13 +258,22 @@ impl Tiling {
                     combine(dst, &self.at[dx * a..(dx + 1) * a], |s| &half[(dy * a + s) * tw..][..tw]);
                 }
             }
+            // interleave the M columns of each tile into the output row (groups of M pixels: vectorises)
             for dy in 0..m.min(h - m * ty) {
                 let dst = &mut out[(m * ty + dy) * w..(m * ty + dy + 1) * w];
-                for (dx, col) in yy[dy * m * tw..(dy + 1) * m * tw].chunks_exact(tw).enumerate() {
-                    for (d, &v) in dst.iter_mut().skip(dx).step_by(m).zip(col) {
-                        let t = v + b;
-                        *d = if !relu || t > zero::<T>() { t } else { zero::<T>() };
+                let cols = &yy[dy * m * tw..(dy + 1) * m * tw];
+                let finish = |v: T| {
+                    let t = v + b;
+                    if !relu || t > zero::<T>() { t } else { zero::<T>() }
+                };
+                let mut groups = dst.chunks_exact_mut(M);
+                for (tx, group) in (&mut groups).enumerate() {
+                    for (dx, d) in group.iter_mut().enumerate() {
+                        *d = finish(cols[dx * tw + tx]);
                     }
+                }
+                for (dx, d) in groups.into_remainder().iter_mut().enumerate() {
+                    *d = finish(cols[dx * tw + w / M]);
                 }
             }
         }

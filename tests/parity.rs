@@ -9,7 +9,8 @@
 //! raw quaternions divided by their norm (short ones in this tiny random model) and then rotated by the
 //! predicted camera, which amplifies the same differences about tenfold (2.7e-5 with a correctly rounded softmax
 //! exp, 3.2e-5 with the one-ulp f32 exp the CPU attention uses, 1.2e-5 since the linears add their bias before
-//! the product's sum instead of after, 8e-6 with the blocked AVX2 attention kernel); their bound is 5e-5, half the 1e-4.
+//! the product's sum instead of after, 8e-6 with the blocked AVX2 attention kernel, 2.5e-5 with the f32 GELU, within
+//! 5 ulp where the f64 one was correctly rounded); their bound is 5e-5, half the 1e-4.
 //!
 //! `NODRIFT3R_TEST_DEVICE=cuda` runs the networks on a GPU (a `--features cuda` build; `common::test_device`),
 //! with every bound 10x wider there (`common::device_tol`; TF32 off). Host-side geometry stays on the CPU.

@@ -15,7 +15,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::attention_avx2;
 use super::blas::{gemm_bf16_into, gemm_into, to_bf16, Threads};
-use super::ops::softmax_last;
+use super::ops::{contiguous_slice, softmax_last};
 use super::softmax::softmax_row;
 
 /// Upper bound on the elements of one score block (generic path, all pairs at once).
@@ -153,11 +153,7 @@ impl CustomOp3 for CpuAttention {
         lv: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         use rayon::prelude::*;
-        let slice = |s: &CpuStorage, l: &Layout| -> Result<Vec<f32>> {
-            let CpuStorage::F32(data) = s else { candle_core::bail!("cpu attention: f32 only") };
-            let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("cpu attention: contiguous inputs only") };
-            Ok(data[a..b].to_vec())
-        };
+        let slice = |s, l| contiguous_slice::<f32>(s, l, "cpu attention");
         let (q, k, v) = (slice(q, lq)?, slice(k, lk)?, slice(v, lv)?);
         let (b, h, n, d) = lq.shape().dims4()?;
         let nk = lk.shape().dims()[2];
@@ -170,7 +166,7 @@ impl CustomOp3 for CpuAttention {
             });
             return Ok((CpuStorage::F32(out), Shape::from((b, h, n, d))));
         }
-        let (qb, kb, vb) = if self.bf16 { (to_bf16(&q), to_bf16(&k), to_bf16(&v)) } else { Default::default() };
+        let (qb, kb, vb) = if self.bf16 { (to_bf16(q), to_bf16(k), to_bf16(v)) } else { Default::default() };
         let failed = std::sync::atomic::AtomicBool::new(false);
         out.par_chunks_mut(n * d).enumerate().for_each(|(pair, out_pair)| {
             let (qo, ko) = (pair * n * d, pair * nk * d);

@@ -4,6 +4,7 @@
 //! column (x). Each half is rotated "rotate-half" style with angles `pos / base^(2k/(d/2))`.
 
 use candle_core::{DType, Device, Result, Tensor, D};
+use super::ops::contiguous_slice;
 
 /// Precomputed cos/sin tables for one token layout, shaped [tokens, head_dim].
 #[derive(Debug, Clone)]
@@ -102,28 +103,30 @@ impl candle_core::CustomOp3 for FusedRope {
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use candle_core::CpuStorage;
         use rayon::prelude::*;
-        let f32s = |s: &'_ CpuStorage, l: &candle_core::Layout| -> Result<Vec<f32>> {
-            let CpuStorage::F32(v) = s else { candle_core::bail!("fused rope: f32 only") };
-            let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("fused rope: contiguous inputs only") };
-            Ok(v[a..b].to_vec())
-        };
-        let (x, cos, sin) = (f32s(x, lx)?, f32s(cos, lc)?, f32s(sin, ls)?);
+        let (x, cos, sin) = (
+            contiguous_slice::<f32>(x, lx, "fused rope")?,
+            contiguous_slice::<f32>(cos, lc, "fused rope")?,
+            contiguous_slice::<f32>(sin, ls, "fused rope")?,
+        );
         let dims = lx.shape().dims();
         let d = dims[dims.len() - 1];
         let tokens = dims[dims.len() - 2];
-        if cos.len() != tokens * d || sin.len() != tokens * d {
+        if cos.len() != tokens * d || sin.len() != tokens * d || d % 4 != 0 {
             candle_core::bail!("fused rope: tables for {} values, input has {tokens} tokens of {d}", cos.len());
         }
         let q = d / 4;
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(tokens * d).zip(x.par_chunks(tokens * d)).for_each(|(o, xs)| {
-            for t in 0..tokens {
-                let (row, c, s) = (&xs[t * d..(t + 1) * d], &cos[t * d..(t + 1) * d], &sin[t * d..(t + 1) * d]);
-                let o = &mut o[t * d..(t + 1) * d];
-                for i in 0..d {
-                    // rotate-half within each half: partner of i is i+q (negated) in the first quarter of a half
-                    let rotated = if (i / q) % 2 == 0 { -row[i + q] } else { row[i - q] };
-                    o[i] = row[i] * c[i] + rotated * s[i];
+            for ((o, row), (c, s)) in o.chunks_exact_mut(d).zip(xs.chunks_exact(d)).zip(cos.chunks_exact(d).zip(sin.chunks_exact(d))) {
+                // rotate-half within each half: the partner of i is i + q (negated) in the first quarter of a half,
+                // i - q in the second; one loop per quarter so that they vectorise
+                for half in [0, 2 * q] {
+                    for i in half..half + q {
+                        o[i] = row[i] * c[i] + (-row[i + q]) * s[i];
+                    }
+                    for i in half + q..half + 2 * q {
+                        o[i] = row[i] * c[i] + row[i - q] * s[i];
+                    }
                 }
             }
         });

@@ -194,9 +194,9 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
 }
 
 
-/// Exact (erf) GELU, parallel over CPU threads and vectorised (`gelu.rs`: f64, rounded once); candle's own unary
-/// kernel is single-threaded scalar libm and was 9-12 % of a ViT block here. Other devices and dtypes use
-/// candle's kernel. Differentiable.
+/// Exact (erf) GELU, parallel over CPU threads and vectorised (`gelu.rs`: f32, within 5 ulp of the correctly
+/// rounded value); candle's own unary kernel is single-threaded scalar libm and was 9-12 % of a ViT block here.
+/// Other devices and dtypes use candle's kernel. Differentiable.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
         x.contiguous()?.apply_op1(ParallelGeluErf)

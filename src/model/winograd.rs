@@ -119,7 +119,11 @@ impl<const M: usize> Tiling<M> {
         // it vectorises)
         phases.fill(zero::<T>());
         for (q, ph) in phases.chunks_exact_mut(tw + 1).enumerate() {
-            let (dst, src) = if q == 0 { (&mut ph[1..], row.get(M - 1..).unwrap_or(&[])) } else { (&mut ph[..], &row[(q - 1).min(row.len())..]) };
+            let (dst, src) = if q == 0 {
+                (&mut ph[1..], row.get(M - 1..).unwrap_or(&[]))
+            } else {
+                (&mut ph[..], &row[(q - 1).min(row.len())..])
+            };
             let groups = src.chunks_exact(M);
             let tail = groups.remainder().first();
             let n = groups.len().min(dst.len());

@@ -56,17 +56,11 @@ pub fn run(preset_name: &str, views: &[usize], resolution: usize, repeats: usize
     for &s in views {
         reset_peak_rss();
         let images = Tensor::randn(0f32, 1.0, (s, 3, side, side), &device)?;
-        let mut best: Option<(Duration, Vec<(&'static str, Duration)>)> = None;
-        for _ in 0..repeats.max(1) {
-            let t = Instant::now();
+        let (total, stages) = best_of(repeats, || {
             let out = model.forward(&images, None, &NetOptions::default(), None)?;
             device.synchronize()?;
-            let total = t.elapsed();
-            if best.as_ref().map(|b| total < b.0).unwrap_or(true) {
-                best = Some((total, out.timings));
-            }
-        }
-        let (total, stages) = best.expect("at least one run");
+            Ok(out.timings)
+        })?;
         if crate::model::blas::precision() == crate::model::blas::Precision::Bf16 {
             eprintln!("{}", bf16_accuracy(&model, &images)?);
         }
@@ -254,16 +248,18 @@ pub fn write_random_model(preset_name: &str, dir: &std::path::Path, seed: u64) -
     Ok(count)
 }
 
-/// Best-of-`repeats` wall time of `f` (after one warm-up run).
-fn best_of(repeats: usize, mut f: impl FnMut() -> candle_core::Result<Tensor>) -> Result<Duration> {
-    f()?;
-    let mut best = Duration::MAX;
+/// The fastest of `repeats` runs of `f` (at least one): its wall time and what it returned.
+fn best_of<T>(repeats: usize, mut f: impl FnMut() -> Result<T>) -> Result<(Duration, T)> {
+    let mut best: Option<(Duration, T)> = None;
     for _ in 0..repeats.max(1) {
         let t = Instant::now();
-        f()?;
-        best = best.min(t.elapsed());
+        let value = f()?;
+        let elapsed = t.elapsed();
+        if best.as_ref().is_none_or(|b| elapsed < b.0) {
+            best = Some((elapsed, value));
+        }
     }
-    Ok(best)
+    Ok(best.expect("at least one run"))
 }
 
 /// Times the pieces of one backbone block of `preset_name` (random weights, QK-norm on, no RoPE) at `views` views
@@ -292,16 +288,21 @@ pub fn run_ops(preset_name: &str, views: usize, resolution: usize, repeats: usiz
     let h = Tensor::randn(0f32, 1.0, (views, tokens, hidden), &dev)?;
     let q = Tensor::randn(0f32, 1.0, (views, heads, tokens, d / heads), &dev)?;
     let q_joint = q.reshape((1, heads, views * tokens, d / heads))?.contiguous()?;
+    // one warm-up run each (first-touch page faults, thread pool start), then the best of `repeats`
+    let time = |f: &dyn Fn() -> candle_core::Result<Tensor>| -> Result<Duration> {
+        f()?;
+        Ok(best_of(repeats, || Ok(f()?))?.0)
+    };
     Ok(vec![
-        ("block per view", best_of(repeats, || block.forward(&x, None))?),
-        ("block across views", best_of(repeats, || block.forward(&joint, None))?),
-        ("qkv", best_of(repeats, || qkv.forward(&x))?),
-        ("proj", best_of(repeats, || proj.forward(&x))?),
-        ("fc1", best_of(repeats, || fc1.forward(&x))?),
-        ("fc2", best_of(repeats, || fc2.forward(&h))?),
-        ("gelu", best_of(repeats, || gelu_erf(&h))?),
-        ("layernorm", best_of(repeats, || norm.forward(&x))?),
-        ("attention per view", best_of(repeats, || scaled_dot_product_attention(&q, &q, &q))?),
-        ("attention across views", best_of(repeats, || scaled_dot_product_attention(&q_joint, &q_joint, &q_joint))?),
+        ("block per view", time(&|| block.forward(&x, None))?),
+        ("block across views", time(&|| block.forward(&joint, None))?),
+        ("qkv", time(&|| qkv.forward(&x))?),
+        ("proj", time(&|| proj.forward(&x))?),
+        ("fc1", time(&|| fc1.forward(&x))?),
+        ("fc2", time(&|| fc2.forward(&h))?),
+        ("gelu", time(&|| gelu_erf(&h))?),
+        ("layernorm", time(&|| norm.forward(&x))?),
+        ("attention per view", time(&|| scaled_dot_product_attention(&q, &q, &q))?),
+        ("attention across views", time(&|| scaled_dot_product_attention(&q_joint, &q_joint, &q_joint))?),
     ])
 }

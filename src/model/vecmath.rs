@@ -95,31 +95,17 @@ mod tests {
         negatives.chain((0..=hi.to_bits()).step_by(step).map(f32::from_bits))
     }
 
-    /// How `exp` compares with the rounded f64 exp over `xs`.
-    struct Agreement {
-        n: usize,
-        /// arguments where they differ, the largest difference (ulp), the signed sum of differences (ulp)
-        off: usize,
-        worst: u32,
-        bias: i64,
-    }
-
-    fn against_rounded_f64_exp(xs: impl Iterator<Item = f32>, exp: impl Fn(f32) -> f32) -> Agreement {
-        let mut a = Agreement { n: 0, off: 0, worst: 0, bias: 0 };
-        for x in xs {
-            let (ours, exact) = (exp(x), (x as f64).exp() as f32);
-            let d = ulps(ours, exact);
-            a.worst = a.worst.max(d);
-            a.off += (d != 0) as usize;
-            a.bias += ours.to_bits() as i64 - exact.to_bits() as i64;
-            a.n += 1;
-        }
-        a
-    }
-
     #[test]
     fn exp_f32_is_within_one_ulp_and_unbiased() {
-        let Agreement { n, off, worst, bias } = against_rounded_f64_exp(sweep(-87.0, 88.0, 97), exp_f32);
+        let (mut n, mut off, mut worst, mut bias) = (0usize, 0usize, 0u32, 0i64);
+        for x in sweep(-87.0, 88.0, 97) {
+            let (ours, exact) = (exp_f32(x), (x as f64).exp() as f32);
+            let d = ulps(ours, exact);
+            worst = worst.max(d);
+            off += (d != 0) as usize;
+            bias += ours.to_bits() as i64 - exact.to_bits() as i64;
+            n += 1;
+        }
         eprintln!("exp_f32: {n} arguments, {off} differ from the rounded f64 exp (max {worst} ulp, net {bias} ulp)");
         assert!(worst <= 1, "exp_f32: {worst} ulps from the rounded f64 exp");
         assert!(off * 100 < n, "exp_f32: {off} of {n} off by one");

@@ -97,11 +97,13 @@ async function main() {
   }
 
   function request() {
-    if (!state.pending) { state.pending = true; requestAnimationFrame(frame); }
+    if (!state.pending) {
+      state.pending = true;
+      requestAnimationFrame((now) => { state.pending = false; frame(now); });
+    }
   }
 
   function frame(now) {
-    state.pending = false;
     const dt = state.last ? Math.min(0.1, (now - state.last) / 1000) : 0;
     state.last = now;
     if (controls.tick(dt)) request(); else state.last = 0;
@@ -130,7 +132,10 @@ async function main() {
   const wanted = params.get('camera');
   const start = wanted === null ? 0 : cameras.findIndex((c) => c.name === wanted);
   if (start < 0) throw new Error(`no camera named "${wanted}" (cameras: ${cameras.map((c) => c.name).join(', ') || 'none'})`);
-  if (cameras.length) snapTo(start); else request();
+  if (cameras.length) snapTo(start);
+  // The first frame at once rather than on an animation frame: a headless browser may find the page idle and
+  // end its virtual-time budget before the first animation frame comes (seen in 4 of 270 runs).
+  frame(performance.now());
 }
 
 // A press and release at CSS pixel (x, y) on the element there, as a user's click without moving.

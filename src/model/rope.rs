@@ -111,8 +111,12 @@ impl candle_core::CustomOp3 for FusedRope {
         let dims = lx.shape().dims();
         let d = dims[dims.len() - 1];
         let tokens = dims[dims.len() - 2];
-        if cos.len() != tokens * d || sin.len() != tokens * d || d % 4 != 0 {
+        if cos.len() != tokens * d || sin.len() != tokens * d {
             candle_core::bail!("fused rope: tables for {} values, input has {tokens} tokens of {d}", cos.len());
+        }
+        if d % 4 != 0 {
+            // two halves (y, x), each rotated half against half
+            candle_core::bail!("fused rope: head dimension {d} is not a multiple of 4");
         }
         let q = d / 4;
         let mut out = vec![0f32; x.len()];

@@ -161,23 +161,22 @@ pub struct TrainStepRow {
 /// `nodrift3r bench --train`: a training step of `preset` turned into an RGC model (a fresh Gaussian head of the
 /// depth head's sizes, SH degree 0), random trainable weights, rendered on the CPU reference in f32 (or the GPU
 /// when `gpu`), the paper's loss weights; LPIPS joins when its weights are installed.
-pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu: bool) -> Result<Vec<TrainStepRow>> {
+pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu: bool, device: &Device) -> Result<Vec<TrainStepRow>> {
     use crate::config::{HeadConfig, HeadKind, ModelConfig, RgcConfig};
     use crate::train::objective::{Clip, Objective};
     use crate::train::render_op::{RasterBackend, SplatRenderer};
-    let device = Device::Cpu;
     let ModelConfig::Single(mut net) = preset(preset_name)? else { anyhow::bail!("{preset_name}: nested models cannot be trained as RGC models") };
     let rgc = RgcConfig { sh_degree: 0, colour_residual: true, skip_channels: 0 };
     net.gs_head = Some(HeadConfig { kind: HeadKind::GsDpt, output_dim: crate::model::rgc::fresh_head_output_dim(&rgc), ..net.head.clone() });
     net.gs_adapter = None;
     net.rgc = Some(rgc);
     let (backend, vars) = crate::weights::Trainable::new(RandomWeights::new(0, 0.02));
-    let model = Da3Model::new(backend.var_builder(candle_core::DType::F32, &device), &ModelConfig::Single(net))?;
-    let lpips = crate::train::lpips::Lpips::load_default(crate::train::lpips::Net::Vgg, &device).ok();
+    let model = Da3Model::new(backend.var_builder(candle_core::DType::F32, device), &ModelConfig::Single(net))?;
+    let lpips = crate::train::lpips::Lpips::load_default(crate::train::lpips::Net::Vgg, device).ok();
     if lpips.is_none() {
         eprintln!("LPIPS weights not installed (scripts/fetch_lpips_weights.sh): timing without the LPIPS term");
     }
-    let backend = if gpu { RasterBackend::Gpu(std::sync::Arc::new(splat_wgpu::Renderer::new()?)) } else { RasterBackend::CpuF32 };
+    let backend = if gpu { crate::train::finetune::make_renderer(crate::train::finetune::RendererChoice::Gpu, device, None)? } else { RasterBackend::CpuF32 };
     let objective = Objective {
         weights: Default::default(),
         renderer: SplatRenderer { backend, options: Default::default(), width: 0, height: 0 },
@@ -187,7 +186,7 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
     let mut rows = Vec::new();
     for &s in views {
         reset_peak_rss();
-        let target = Tensor::rand(0f32, 1.0, (s, side, side, 3), &device)?;
+        let target = Tensor::rand(0f32, 1.0, (s, side, side, 3), device)?;
         let images = target.permute((0, 3, 1, 2))?.affine(4.0, -2.0)?.contiguous()?;
         let t = Instant::now();
         let terms = objective.evaluate(&model, &Clip { images: &images, target_rgb: &target, gt_pose: None, gt_rays: None, targets: None }, &Default::default())?;

@@ -204,6 +204,10 @@ struct FinetuneArgs {
     /// Rasterizer: auto (GPU adapter, else CPU) | gpu | cpu
     #[arg(long, default_value = "auto")]
     renderer: String,
+    /// wgpu adapter of the rasterizer: #N (index), pci:DOMAIN:BUS:DEV.FN, or a name substring. Default:
+    /// SPLAT_WGPU_ADAPTER, else the GPU of the CUDA --device (matched by PCI bus id), else the best adapter.
+    #[arg(long)]
+    render_adapter: Option<String>,
     /// SH degree of a new Gaussian head.
     #[arg(long, default_value_t = 0)]
     sh_degree: usize,
@@ -316,6 +320,7 @@ fn finetune(a: FinetuneArgs) -> Result<()> {
         keep_checkpoints: a.keep,
         val_every: a.val_every,
         renderer: a.renderer.parse()?,
+        render_adapter: a.render_adapter,
         sh_degree: a.sh_degree,
         seed: a.seed,
         resume: a.resume,
@@ -455,7 +460,7 @@ struct BenchArgs {
     /// build and a CPU with AMX-BF16 or AVX512-BF16).
     #[arg(long, default_value = "f32")]
     dtype: String,
-    /// `cpu`, or `cuda[:N]` when built with `--features cuda` (inference timing only).
+    /// `cpu`, or `cuda[:N]` when built with `--features cuda` (inference, and with --train the training step).
     #[arg(long, default_value = "cpu")]
     device: String,
     /// With a CUDA device: let f32 matmuls use TF32 tensor cores (candle's default, as torch's, is full f32).
@@ -464,7 +469,8 @@ struct BenchArgs {
     /// Time one RGC training step (forward, render, losses, backward) instead of inference.
     #[arg(long)]
     train: bool,
-    /// With --train: render on the wgpu adapter instead of the CPU reference.
+    /// With --train: render on the wgpu adapter (with a CUDA --device: the same GPU, matched by PCI bus id) instead
+    /// of the CPU reference.
     #[arg(long)]
     gpu: bool,
     /// Instead of timing: write the preset with random weights as a model folder (for timing `finetune`).
@@ -483,11 +489,10 @@ fn parse_view_counts(list: &str) -> Result<Vec<usize>> {
 
 fn bench(args: BenchArgs) -> Result<()> {
     set_threads(args.threads)?;
-    set_precision(&args.dtype)?;
     let views = parse_view_counts(&args.views)?;
     anyhow::ensure!(views.iter().all(|&v| v > 0), "--views must be positive");
     let device: ComputeDevice = args.device.parse()?;
-    anyhow::ensure!(device == ComputeDevice::Cpu || !args.train, "--train runs on the CPU (--gpu renders with wgpu)");
+    set_precision(&args.dtype, device)?;
     anyhow::ensure!(!args.tf32 || device != ComputeDevice::Cpu, "--tf32 is for a CUDA device");
     if let Some(dir) = &args.write_model {
         let n = nodrift3r::bench::write_random_model(&args.preset, dir, 0)?;
@@ -505,7 +510,9 @@ fn bench(args: BenchArgs) -> Result<()> {
         return Ok(());
     }
     if args.train {
-        for row in nodrift3r::bench::run_train_step(&args.preset, &views, args.res, args.gpu)? {
+        candle_core::cuda::set_gemm_reduced_precision_f32(args.tf32);
+        let device = device.candle()?;
+        for row in nodrift3r::bench::run_train_step(&args.preset, &views, args.res, args.gpu, &device)? {
             println!("{}", nodrift3r::bench::format_train_row(&args.preset, &row));
         }
         return Ok(());
@@ -590,8 +597,14 @@ fn set_threads(threads: Option<usize>) -> Result<()> {
     Ok(())
 }
 
-fn set_precision(dtype: &str) -> Result<()> {
+fn set_precision(dtype: &str, device: ComputeDevice) -> Result<()> {
     let p: nodrift3r::model::blas::Precision = dtype.parse().context("--dtype")?;
+    // bf16 is the CPU's bf16 product path; CUDA runs the network in f32 (TF32 products with `bench --tf32`)
+    anyhow::ensure!(
+        p != nodrift3r::model::blas::Precision::Bf16 || device == ComputeDevice::Cpu,
+        "--dtype bf16 is the CPU's bf16 path (an MKL build on a CPU with AMX-BF16 or AVX512-BF16); on {device:?} the \
+         network runs in f32: leave --dtype at f32"
+    );
     if p == nodrift3r::model::blas::Precision::Bf16 {
         eprintln!("matrix products in bf16 (f32 accumulation); everything else in f32");
     }
@@ -600,7 +613,8 @@ fn set_precision(dtype: &str) -> Result<()> {
 
 fn reconstruct(args: ReconstructArgs) -> Result<()> {
     set_threads(args.threads)?;
-    set_precision(&args.dtype)?;
+    let device: ComputeDevice = args.device.parse()?;
+    set_precision(&args.dtype, device)?;
     let formats = export::parse_formats(&args.export)?;
     anyhow::ensure!(!args.colmap_text || formats.contains(&ExportFormat::Colmap), "--colmap-text needs `colmap` in --export");
     let options = ReconstructOptions {
@@ -612,7 +626,6 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
         seed: args.seed,
     };
     anyhow::ensure!(args.process_res >= 14, "--process-res must be at least 14");
-    let device: ComputeDevice = args.device.parse()?;
     if args.output.exists() && !args.output.is_dir() {
         anyhow::bail!("output {} exists and is not a directory", args.output.display());
     }
@@ -671,6 +684,9 @@ struct EvalArgs {
     /// Rasterizer: auto | gpu | cpu
     #[arg(long, default_value = "auto")]
     renderer: String,
+    /// wgpu adapter of the rasterizer (as finetune's --render-adapter).
+    #[arg(long)]
+    render_adapter: Option<String>,
     #[arg(short, long)]
     output: PathBuf,
     #[arg(long)]
@@ -700,7 +716,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         route: a.target_cameras.parse()?,
         refine: nodrift3r::eval::refine::RefineOptions { iterations: a.refine_steps, ..Default::default() },
         lpips: !a.no_lpips,
-        backend: nodrift3r::train::finetune::make_renderer(a.renderer.parse()?)?,
+        backend: nodrift3r::train::finetune::make_renderer(a.renderer.parse()?, &device.candle()?, a.render_adapter.as_deref())?,
         out: a.output,
         seed: a.seed,
     };

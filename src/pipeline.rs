@@ -52,6 +52,32 @@ impl ComputeDevice {
     }
 }
 
+/// The wgpu adapter on the same physical GPU as a CUDA `device`, by PCI bus id (names are shared by identical
+/// GPUs; the bus id is not). `None` for the CPU.
+pub fn same_gpu_adapter(device: &Device) -> Result<Option<splat_wgpu::AdapterChoice>> {
+    if device.is_cpu() {
+        return Ok(None);
+    }
+    cuda_pci_bus_id(device).map(|id| Some(splat_wgpu::AdapterChoice::PciBusId(splat_wgpu::normalise_pci_bus_id(&id))))
+}
+
+/// `DOMAIN:BUS:DEVICE.0` of a CUDA device, from the driver's PCI attributes.
+#[cfg(feature = "cuda")]
+fn cuda_pci_bus_id(device: &Device) -> Result<String> {
+    use cudarc::driver::sys::CUdevice_attribute as A;
+    let Device::Cuda(d) = device else { bail!("{device:?} is not a CUDA device") };
+    let stream = d.cuda_stream();
+    let ctx = stream.context();
+    let get = |a: A| ctx.attribute(a).map_err(|e| anyhow::anyhow!("reading the CUDA device's PCI location: {e:?}"));
+    let (domain, bus, dev) = (get(A::CU_DEVICE_ATTRIBUTE_PCI_DOMAIN_ID)?, get(A::CU_DEVICE_ATTRIBUTE_PCI_BUS_ID)?, get(A::CU_DEVICE_ATTRIBUTE_PCI_DEVICE_ID)?);
+    Ok(format!("{domain:04x}:{bus:02x}:{dev:02x}.0"))
+}
+
+#[cfg(not(feature = "cuda"))]
+fn cuda_pci_bus_id(device: &Device) -> Result<String> {
+    bail!("{device:?}: this build has no CUDA")
+}
+
 #[derive(Debug, Clone)]
 pub struct ReconstructOptions {
     pub process_res: usize,

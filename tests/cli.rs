@@ -297,3 +297,31 @@ fn bench_ops_times_every_piece_of_a_block() {
         assert!(ms > 0.0 && ms.is_finite(), "{line}");
     }
 }
+
+/// `NODRIFT3R_GENERIC_OPS=1` announces itself in one stderr line, runs the whole reconstruction on the device-generic
+/// paths (a CPU kernel would be an error naming it) and gives the fast paths' cameras to float precision.
+#[test]
+fn generic_ops_mode_announces_itself_and_reconstructs_the_same_cameras() {
+    let dir = temp_dir("generic-mode");
+    let cameras = |out: &Path| -> Vec<f64> {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cameras.json")).unwrap()).unwrap();
+        v["cameras"].as_array().unwrap().iter().flat_map(|c| {
+            let w2c = c["w2c"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect::<Vec<_>>();
+            w2c.into_iter().chain(["fx", "fy", "cx", "cy"].map(|k| c[k].as_f64().unwrap()))
+        }).collect()
+    };
+    let fast = reconstruct(&[&repo("fixtures/examples")], &tiny_model(), &dir.join("fast"), &["--export", "cameras"]);
+    assert!(fast.status.success(), "{}", stderr(&fast));
+    assert!(!stderr(&fast).contains("generic ops"), "{}", stderr(&fast));
+    let mut c = bin();
+    c.arg("reconstruct").arg(repo("fixtures/examples")).arg("--model").arg(tiny_model()).arg("-o").arg(dir.join("generic"));
+    let generic = c.args(["--process-res", "98", "--threads", "2", "--export", "cameras"]).env("NODRIFT3R_GENERIC_OPS", "1").output().unwrap();
+    let err = stderr(&generic);
+    assert!(generic.status.success(), "{err}");
+    assert_eq!(err.lines().filter(|l| l.contains("generic ops")).count(), 1, "one announcement line: {err}");
+    let (a, b) = (cameras(&dir.join("fast")), cameras(&dir.join("generic")));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() <= 1e-3 * x.abs().max(1.0), "fast {x} vs generic {y}");
+    }
+}

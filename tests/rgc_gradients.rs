@@ -32,12 +32,12 @@ struct Setup {
 }
 
 /// Ground truth: two photos of the bundled examples, cameras 0.1 apart with f = 40 px.
-fn setup(dtype: DType) -> Setup {
-    let dir = std::env::temp_dir().join(format!("nodrift3r-rgc-grad-{}-{dtype:?}", std::process::id()));
+fn setup(dtype: DType, dev: &Device) -> Setup {
+    let dir = std::env::temp_dir().join(format!("nodrift3r-rgc-grad-{}-{dtype:?}-{:?}", std::process::id(), dev.location()));
     let _ = std::fs::remove_dir_all(&dir);
     init_checkpoint(common::fixture_dir("da3/swiglu").to_str().unwrap(), &dir, 1, 11).unwrap();
     let cfg = nodrift3r::config::ModelConfig::from_file(&dir.join("config.json")).unwrap();
-    let (loader, vars) = StrictLoader::trainable(&dir.join("model.safetensors"), dtype, &Device::Cpu).unwrap();
+    let (loader, vars) = StrictLoader::trainable(&dir.join("model.safetensors"), dtype, dev).unwrap();
     let model = Da3Model::new(loader.vb.clone(), &cfg).unwrap();
     loader.finish().unwrap();
 
@@ -49,9 +49,9 @@ fn setup(dtype: DType) -> Setup {
             rgb.extend(img.pixels().map(|p| p[c] as f64 / 255.0));
         }
     }
-    let rgb = Tensor::from_vec(rgb, (VIEWS, 3, H, W), &Device::Cpu).unwrap();
-    let mean = Tensor::new(&[0.485f64, 0.456, 0.406], &Device::Cpu).unwrap().reshape((1, 3, 1, 1)).unwrap();
-    let std = Tensor::new(&[0.229f64, 0.224, 0.225], &Device::Cpu).unwrap().reshape((1, 3, 1, 1)).unwrap();
+    let rgb = Tensor::from_vec(rgb, (VIEWS, 3, H, W), dev).unwrap();
+    let mean = Tensor::new(&[0.485f64, 0.456, 0.406], dev).unwrap().reshape((1, 3, 1, 1)).unwrap();
+    let std = Tensor::new(&[0.229f64, 0.224, 0.225], dev).unwrap().reshape((1, 3, 1, 1)).unwrap();
     let images = rgb.broadcast_sub(&mean).unwrap().broadcast_div(&std).unwrap().to_dtype(dtype).unwrap();
 
     let k = nalgebra::Matrix3::new(40.0, 0.0, W as f64 / 2.0, 0.0, 40.0, H as f64 / 2.0, 0.0, 0.0, 1.0);
@@ -59,8 +59,8 @@ fn setup(dtype: DType) -> Setup {
     second[(0, 3)] = -0.1;
     let cams = [(nalgebra::Matrix3x4::identity(), k), (second, k)];
     let enc: Vec<f64> = cams.iter().flat_map(|(e, k)| nodrift3r::geometry::extri_intri_to_pose_encoding(e, k, H, W)).collect();
-    let gt_pose = Tensor::from_vec(enc, (VIEWS, 9), &Device::Cpu).unwrap().to_dtype(dtype).unwrap();
-    let (e, kt) = camera_tensors(&cams, dtype, &Device::Cpu).unwrap();
+    let gt_pose = Tensor::from_vec(enc, (VIEWS, 9), dev).unwrap().to_dtype(dtype).unwrap();
+    let (e, kt) = camera_tensors(&cams, dtype, dev).unwrap();
     let (rh, rw) = (8 * H / 14, 8 * W / 14);
     let gt_rays = rays_from_cameras(&e, &kt, rh, rw, H, W).unwrap();
     Setup { model, vars, images, target_rgb: rgb.permute((0, 2, 3, 1)).unwrap().to_dtype(dtype).unwrap(), gt_pose, gt_rays }
@@ -72,7 +72,7 @@ fn objective(s: &Setup, backend: RasterBackend, intrinsics: &RenderIntrinsics) -
     let objective = Objective {
         weights: LossWeights::default(),
         renderer: SplatRenderer { backend, options: RenderOptions::default(), width: W, height: H },
-        lpips: Some(lpips(s.images.dtype())),
+        lpips: Some(lpips(s.images.dtype(), s.images.device())),
     };
     let clip = Clip { images: &s.images, target_rgb: &s.target_rgb, gt_pose: Some(&s.gt_pose), gt_rays: Some(&s.gt_rays), targets: None };
     let terms = objective.evaluate(&s.model, &clip, intrinsics).unwrap();
@@ -82,8 +82,8 @@ fn objective(s: &Setup, backend: RasterBackend, intrinsics: &RenderIntrinsics) -
 
 /// LPIPS-VGG with seeded random weights: the test checks the gradient path, not the metric's values (those are
 /// checked against the `lpips` package in tests/lpips.rs).
-fn lpips(dtype: DType) -> Lpips {
-    let vb = candle_nn::VarBuilder::from_backend(Box::new(RandomWeights::new(5, 0.05)), dtype, Device::Cpu);
+fn lpips(dtype: DType, dev: &Device) -> Lpips {
+    let vb = candle_nn::VarBuilder::from_backend(Box::new(RandomWeights::new(5, 0.05)), dtype, dev.clone());
     Lpips::new(Net::Vgg, vb).unwrap()
 }
 
@@ -126,7 +126,7 @@ const SAMPLED: &[(&str, &str)] = &[
 
 #[test]
 fn end_to_end_gradients_equal_finite_differences() {
-    let s = setup(DType::F64);
+    let s = setup(DType::F64, &Device::Cpu);
     let (loss, intrinsics) = objective(&s, RasterBackend::CpuF64, &RenderIntrinsics::Predicted);
     let grads = backward(&loss, &s.vars.vars()).unwrap();
     // the step differentiates with the intrinsics as constants (the rasterizer has no intrinsics gradient), so the
@@ -162,7 +162,7 @@ fn end_to_end_gradients_equal_finite_differences() {
             let at = |d: f64| {
                 let mut v = flat.clone();
                 v[idx] += d;
-                var.set(&Tensor::from_vec(v, original.dims(), &Device::Cpu).unwrap()).unwrap();
+                var.set(&Tensor::from_vec(v, original.dims(), original.device()).unwrap()).unwrap();
                 scalar(&objective(&s, RasterBackend::CpuF64, &fixed).0)
             };
             let mut verdict = "FAIL";
@@ -185,10 +185,13 @@ fn end_to_end_gradients_equal_finite_differences() {
     assert!(report.iter().all(|r| r.starts_with("ok")), "gradients differ from finite differences:\n{}", report.join("\n"));
 }
 
+/// f32 on the test device (`NODRIFT3R_TEST_DEVICE`: the CPU's fast paths, the generic ones under
+/// `NODRIFT3R_GENERIC_OPS=1`, or CUDA) against f64 on the CPU: relative L2 difference of every parameter's gradient
+/// at most 1e-3 (measured on the CPU: ~1e-5; the bound leaves room for the GPU's summation orders).
 #[test]
 fn f32_fast_paths_agree_with_f64_gradients() {
-    let s64 = setup(DType::F64);
-    let s32 = setup(DType::F32);
+    let s64 = setup(DType::F64, &Device::Cpu);
+    let s32 = setup(DType::F32, &common::test_device());
     let g64 = backward(&objective(&s64, RasterBackend::CpuF64, &RenderIntrinsics::Predicted).0, &s64.vars.vars()).unwrap();
     let g32 = backward(&objective(&s32, RasterBackend::CpuF32, &RenderIntrinsics::Predicted).0, &s32.vars.vars()).unwrap();
     let mut worst = (0f64, String::new());
@@ -213,9 +216,9 @@ fn f32_fast_paths_agree_with_f64_gradients() {
 /// paths, and computes what the trainable one computes.
 #[test]
 fn evaluation_mode_builds_no_graph_and_agrees() {
-    let s = setup(DType::F32);
+    let s = setup(DType::F32, &common::test_device());
     let cfg = nodrift3r::config::ModelConfig::Single(s.model.main_net().config().clone());
-    let eval = Da3Model::new(s.vars.detached_var_builder(DType::F32, &Device::Cpu), &cfg).unwrap();
+    let eval = Da3Model::new(s.vars.detached_var_builder(DType::F32, &common::test_device()), &cfg).unwrap();
     let opts = nodrift3r::model::net::NetOptions { infer_gs: true, ..Default::default() };
     let train_out = s.model.forward(&s.images, None, &opts, None).unwrap();
     let eval_out = eval.forward(&s.images, None, &opts, None).unwrap();
@@ -229,5 +232,29 @@ fn evaluation_mode_builds_no_graph_and_agrees() {
         assert!(!b.track_op(), "{name}: the evaluation model must not record a graph");
         let e = common::rel_err(b, a);
         assert!(e < 1e-4, "{name}: evaluation and training forwards differ by {e:.2e}");
+    }
+}
+
+/// Which implementations a training step dispatches (the objective and its backward, f32): the device-generic
+/// custom ops always (checkpointed blocks and heads, recomputing attention, the render bridge); CPU kernels on the
+/// CPU, and none at all in the generic-path mode (`NODRIFT3R_GENERIC_OPS=1`, where a CUDA tensor's paths run).
+#[test]
+fn a_training_step_dispatches_the_paths_its_mode_says() {
+    use nodrift3r::model::dispatch::{counts_of, generic_mode, PathKind};
+    let s = setup(DType::F32, &Device::Cpu);
+    let (loss, _) = objective(&s, RasterBackend::CpuF32, &RenderIntrinsics::Predicted);
+    backward(&loss, &s.vars.vars()).unwrap();
+    let generic = counts_of(PathKind::Generic);
+    let cpu = counts_of(PathKind::CpuKernel);
+    eprintln!("generic ops mode: {}; dispatches: {}", generic_mode(), nodrift3r::model::dispatch::summary());
+    for op in ["checkpoint", "recomputed-attention", "splat-render"] {
+        assert!(generic.get(op).is_some_and(|&n| n > 0), "generic op {op} never dispatched: {generic:?}");
+    }
+    if generic_mode() {
+        assert!(cpu.is_empty(), "CPU kernels ran in generic ops mode: {cpu:?}");
+    } else {
+        for op in ["conv2d", "conv2d-relu", "cpu-attention", "parallel-gelu-erf", "lpips-max-pool2d", "lpips-normalize-channels"] {
+            assert!(cpu.get(op).is_some_and(|&n| n > 0), "CPU kernel {op} not counted: {cpu:?}");
+        }
     }
 }

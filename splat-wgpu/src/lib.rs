@@ -15,5 +15,5 @@ pub mod sh;
 pub mod types;
 
 pub use real::Real;
-pub use gpu::{GpuForward, Renderer, RendererConfig};
+pub use gpu::{list_adapters, normalise_pci_bus_id, AdapterChoice, GpuForward, Renderer, RendererConfig};
 pub use types::*;

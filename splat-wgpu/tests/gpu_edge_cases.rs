@@ -2,7 +2,7 @@
 //! bad input and adapter selection.
 mod common;
 use common::{camera, out_grads, scene, Rng};
-use splat_wgpu::{cpu, Gaussians, RenderOptions, Renderer, RendererConfig};
+use splat_wgpu::{cpu, AdapterChoice, Gaussians, RenderOptions, Renderer, RendererConfig};
 
 fn max_diff(a: &[[f32; 3]], b: &[[f32; 3]]) -> f32 {
     a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
@@ -74,6 +74,30 @@ fn bad_input_and_unknown_adapter_are_errors() {
     let ok = scene(&mut rng, 4, 1, 0.5, false);
     let err = r.render(&ok, &cam, &RenderOptions { near: -1.0, ..Default::default() }).unwrap_err();
     assert!(err.to_string().contains("near"), "{err}");
-    let e = Renderer::with_config(&RendererConfig { adapter: Some("no-such-adapter-xyz".into()), ..Default::default() }).err().unwrap();
-    assert!(e.to_string().contains("matches no adapter"), "{e}");
+    for bad in ["no-such-adapter-xyz", "#999", "pci:0000:ff:1f.7"] {
+        let e = Renderer::with_config(&RendererConfig { adapter: Some(AdapterChoice::parse(bad)), ..Default::default() }).err().unwrap();
+        assert!(e.to_string().contains("matches no adapter") && e.to_string().contains("#0 "), "{bad}: {e}");
+    }
+}
+
+/// An adapter picked by its index is the adapter listed under that index; a PCI bus id is matched whatever its
+/// spelling (CUDA prints 8-digit domains, Vulkan 4), and the choice strings parse as documented.
+#[test]
+fn adapters_are_picked_by_index_and_pci_bus_id() {
+    assert_eq!(AdapterChoice::parse("#2"), AdapterChoice::Index(2));
+    assert_eq!(AdapterChoice::parse("1"), AdapterChoice::Index(1));
+    assert_eq!(AdapterChoice::parse("pci:00000000:3B:00.0"), AdapterChoice::PciBusId("0000:3b:00.0".into()));
+    assert_eq!(AdapterChoice::parse("pci:3b:00.0"), AdapterChoice::PciBusId("0000:3b:00.0".into()));
+    assert_eq!(AdapterChoice::parse("llvmpipe"), AdapterChoice::Name("llvmpipe".into()));
+    let listed = splat_wgpu::list_adapters();
+    assert!(!listed.is_empty(), "no adapter listed (lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)");
+    for (i, line) in listed.iter().enumerate() {
+        let r = Renderer::with_config(&RendererConfig { adapter: Some(AdapterChoice::Index(i)), ..Default::default() }).unwrap();
+        assert!(line.starts_with(&format!("#{i} {}", r.adapter_name().split(" (").next().unwrap())), "{line} vs {}", r.adapter_name());
+        let pci = r.pci_bus_id();
+        if !pci.is_empty() {
+            let by_pci = Renderer::with_config(&RendererConfig { adapter: Some(AdapterChoice::parse(&format!("pci:{pci}"))), ..Default::default() }).unwrap();
+            assert_eq!(by_pci.pci_bus_id(), pci);
+        }
+    }
 }

@@ -260,7 +260,8 @@ fn evaluate_scene(cfg: &EvalConfig, engine: &Engine, label: &str, scene: &Scene,
                 w2c = refine_pose(&renderer, &packed, &w2c, intr, &target, &cfg.refine)?.w2c;
             }
             let cam: Vec<f32> = (0..3).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| w2c[(r, c)] as f32).collect();
-            let cam = Tensor::from_vec(cam, (1, 3, 4), &Device::Cpu)?;
+            // on the Gaussians' device (the render op takes both inputs from one device)
+            let cam = Tensor::from_vec(cam, (1, 3, 4), packed.device())?.to_dtype(packed.dtype())?;
             let rendered = renderer.render(&packed, &cam, &[intr])?.narrow(3, 0, 3)?.squeeze(0)?.clamp(0f32, 1f32)?;
             let rgb: Vec<f32> = rendered.flatten_all()?.to_vec1::<f32>()?;
             let pred_img = RgbImageF64::new(pred.width, pred.height, rgb.iter().map(|&v| v as f64).collect())?;

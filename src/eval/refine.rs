@@ -57,7 +57,7 @@ pub fn refine_pose(
     ensure!(renderer.width == w && renderer.height == h, "renderer is {}x{}, the target {w}x{h}", renderer.width, renderer.height);
     let dev = gaussians.device().clone();
     let gaussians = gaussians.to_dtype(DType::F32)?.detach();
-    let target = target.to_dtype(DType::F32)?.unsqueeze(0)?;
+    let target = target.to_device(&dev)?.to_dtype(DType::F32)?.unsqueeze(0)?;
     let gens = generators(&dev)?;
     let xi = Var::zeros(6, DType::F32, &dev)?;
     let mut opt = AdamW::new(vec![("xi".into(), xi.clone(), 0)], vec![Group { name: "pose".into(), lr: opts.lr, weight_decay: 0.0 }])?;

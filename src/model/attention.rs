@@ -7,13 +7,15 @@
 //! each small product instead, which left local attention (96 products of 257x64x257 for DA3-LARGE at 6 views) far
 //! below the gemm's throughput.
 //!
-//! Tracked inputs go through `RecomputedAttention`: its backward recomputes the scores chunk by chunk instead of
+//! Tracked inputs get a backward (`recomputed_backward`, candle ops, so every device) that recomputes the scores chunk by chunk instead of
 //! keeping them, so a training step's memory grows linearly with the number of views (a global block over S views
 //! would otherwise keep S²·Np² scores per head).
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::attention_avx2;
+use super::custom_grad::with_backward3;
+use super::dispatch::{cpu_kernels, enter_cpu_kernel};
 use super::blas::{gemm_bf16_into, gemm_into, to_bf16, Threads};
 use super::ops::{contiguous_slice, softmax_last};
 use super::softmax::softmax_row;
@@ -24,17 +26,23 @@ const MAX_SCORE_ELEMS: usize = 32 * 1024 * 1024;
 const CPU_QUERY_CHUNK: usize = 256;
 
 pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
-    let fast = q.device().is_cpu()
-        && q.dtype() == candle_core::DType::F32
-        && !(q.track_op() || k.track_op() || v.track_op());
+    let tracked = q.track_op() || k.track_op() || v.track_op();
     let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
-    if fast {
-        let bf16 = crate::model::ops::bf16_product(&[&q, &k, &v]);
-        q.apply_op3_no_bwd(&k, &v, &CpuAttention { bf16, kernel: !bf16 && kernel_for(q.dim(3)?) })
-    } else if q.track_op() || k.track_op() || v.track_op() {
-        q.apply_op3(&k, &v, RecomputedAttention)
+    if tracked {
+        // the value without a graph, the backward recomputing the scores (no S²·Np² scores kept per head)
+        let value = untracked_attention(&q.detach(), &k.detach(), &v.detach())?;
+        return with_backward3("recomputed-attention", &q, &k, &v, value, Box::new(recomputed_backward));
+    }
+    untracked_attention(&q, &k, &v)
+}
+
+/// Attention of contiguous inputs without a graph: the CPU kernels for f32 on the CPU, else the chunked composition.
+fn untracked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    if cpu_kernels(q.device()) && q.dtype() == candle_core::DType::F32 {
+        let bf16 = crate::model::ops::bf16_product(&[q, k, v]);
+        q.apply_op3_no_bwd(k, v, &CpuAttention { bf16, kernel: !bf16 && kernel_for(q.dim(3)?) })
     } else {
-        chunked_attention(&q, &k, &v)
+        chunked_attention(q, k, v)
     }
 }
 
@@ -43,62 +51,33 @@ fn query_chunk(b: usize, h: usize, n: usize, nk: usize) -> usize {
     (MAX_SCORE_ELEMS / (b * h * nk).max(1)).clamp(1, n)
 }
 
-/// Attention whose backward recomputes softmax(q kᵀ/√d) per query chunk (flash-attention's trade: one more
-/// q·kᵀ product instead of keeping every score).
-struct RecomputedAttention;
-
-fn storage_tensor(s: &CpuStorage, l: &Layout) -> Result<Tensor> {
-    let (a, b) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("attention: contiguous inputs only".into()))?;
-    let dev = candle_core::Device::Cpu;
-    match s {
-        CpuStorage::F32(d) => Tensor::from_slice(&d[a..b], l.shape(), &dev),
-        CpuStorage::F64(d) => Tensor::from_slice(&d[a..b], l.shape(), &dev),
-        _ => candle_core::bail!("attention: f32 or f64 only"),
+/// The backward of attention, recomputing softmax(q kᵀ/√d) per query chunk (flash-attention's trade: one more
+/// q·kᵀ product instead of keeping every score). Candle ops only: it runs on every device.
+fn recomputed_backward(q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let (q, k, v, grad) = (q.detach(), k.detach(), v.detach(), grad.detach());
+    let (b, h, n, d) = q.dims4()?;
+    let nk = k.dim(2)?;
+    let scale = 1.0 / (d as f64).sqrt();
+    let kt = k.t()?.contiguous()?;
+    let chunk = query_chunk(b, h, n, nk);
+    let (mut dq, mut dk, mut dv) = (Vec::new(), k.zeros_like()?, v.zeros_like()?);
+    let mut start = 0;
+    while start < n {
+        let len = chunk.min(n - start);
+        let qc = q.narrow(2, start, len)?;
+        let go = grad.narrow(2, start, len)?.contiguous()?;
+        let p = candle_nn::ops::softmax_last_dim(&(qc.matmul(&kt)? * scale)?)?; // [b, h, len, nk]
+        let o = p.matmul(&v)?;
+        dv = (dv + p.t()?.matmul(&go)?)?;
+        let dp = go.matmul(&v.t()?)?;
+        let row = (&go * &o)?.sum_keepdim(3)?;
+        let ds = (&p * dp.broadcast_sub(&row)?)?;
+        dq.push((ds.matmul(&k)? * scale)?);
+        dk = (dk + (ds.t()?.matmul(&qc)? * scale)?)?;
+        start += len;
     }
-}
-
-impl CustomOp3 for RecomputedAttention {
-    fn name(&self) -> &'static str {
-        "recomputed-attention"
-    }
-
-    fn cpu_fwd(&self, q: &CpuStorage, lq: &Layout, k: &CpuStorage, lk: &Layout, v: &CpuStorage, lv: &Layout) -> Result<(CpuStorage, Shape)> {
-        if matches!(q, CpuStorage::F32(_)) {
-            return CpuAttention { bf16: false, kernel: kernel_for(lq.shape().dims()[3]) }.cpu_fwd(q, lq, k, lk, v, lv);
-        }
-        let out = chunked_attention(&storage_tensor(q, lq)?, &storage_tensor(k, lk)?, &storage_tensor(v, lv)?)?;
-        let (storage, layout) = out.storage_and_layout();
-        let candle_core::Storage::Cpu(cpu) = &*storage else { candle_core::bail!("attention: CPU storage expected") };
-        debug_assert!(layout.is_contiguous() && layout.start_offset() == 0);
-        Ok((cpu.clone(), out.shape().clone()))
-    }
-
-    fn bwd(&self, q: &Tensor, k: &Tensor, v: &Tensor, _out: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (q, k, v, grad) = (q.detach(), k.detach(), v.detach(), grad.detach());
-        let (b, h, n, d) = q.dims4()?;
-        let nk = k.dim(2)?;
-        let scale = 1.0 / (d as f64).sqrt();
-        let kt = k.t()?.contiguous()?;
-        let chunk = query_chunk(b, h, n, nk);
-        let (mut dq, mut dk, mut dv) = (Vec::new(), k.zeros_like()?, v.zeros_like()?);
-        let mut start = 0;
-        while start < n {
-            let len = chunk.min(n - start);
-            let qc = q.narrow(2, start, len)?;
-            let go = grad.narrow(2, start, len)?.contiguous()?;
-            let p = candle_nn::ops::softmax_last_dim(&(qc.matmul(&kt)? * scale)?)?; // [b, h, len, nk]
-            let o = p.matmul(&v)?;
-            dv = (dv + p.t()?.matmul(&go)?)?;
-            let dp = go.matmul(&v.t()?)?;
-            let row = (&go * &o)?.sum_keepdim(3)?;
-            let ds = (&p * dp.broadcast_sub(&row)?)?;
-            dq.push((ds.matmul(&k)? * scale)?);
-            dk = (dk + (ds.t()?.matmul(&qc)? * scale)?)?;
-            start += len;
-        }
-        let dq = if dq.len() == 1 { dq.pop().unwrap() } else { Tensor::cat(&dq, 2)? };
-        Ok((Some(dq), Some(dk), Some(dv)))
-    }
+    let dq = if dq.len() == 1 { dq.pop().unwrap() } else { Tensor::cat(&dq, 2)? };
+    Ok((Some(dq), Some(dk), Some(dv)))
 }
 
 /// Differentiable reference formulation, chunked over queries.
@@ -153,6 +132,7 @@ impl CustomOp3 for CpuAttention {
         lv: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         use rayon::prelude::*;
+        enter_cpu_kernel("cpu-attention")?;
         let slice = |s, l| contiguous_slice::<f32>(s, l, "cpu attention");
         let (q, k, v) = (slice(q, lq)?, slice(k, lk)?, slice(v, lv)?);
         let (b, h, n, d) = lq.shape().dims4()?;

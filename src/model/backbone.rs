@@ -211,7 +211,7 @@ impl Backbone {
 /// kept and its activations are recomputed in the backward, which takes a training step's backbone memory from
 /// ~56 token-sized tensors per block to one.
 fn run_block(blk: &Block, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
-    if !(x.track_op() && x.device().is_cpu()) {
+    if !x.track_op() {
         return blk.forward(x, rope);
     }
     let (blk, rope) = (blk.clone(), rope.cloned());

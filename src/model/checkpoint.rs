@@ -10,7 +10,7 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use candle_core::{backprop::GradStore, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, TensorId, Var};
+use candle_core::{backprop::GradStore, Result, Shape, Tensor, TensorId, Var};
 
 /// A recomputable piece: inputs to outputs.
 pub type Piece = Arc<dyn Fn(&[Tensor]) -> anyhow::Result<Vec<Tensor>> + Send + Sync>;
@@ -39,21 +39,22 @@ pub fn backward(loss: &Tensor, params: &[Var]) -> Result<GradStore> {
 }
 
 /// Runs `piece` on `inputs`; when anything is tracked, its intermediates are recomputed in the backward instead of
-/// kept. Inputs and outputs are any number of tensors of one dtype.
+/// kept. Inputs and outputs are any number of tensors of one dtype, on any device (the op is a
+/// [`custom_grad`](super::custom_grad) pass-through: nothing in it is device-specific).
 pub fn checkpoint(inputs: &[Tensor], piece: Piece) -> anyhow::Result<Vec<Tensor>> {
     // the forward runs on detached inputs: the piece's own graph (through its parameters) is dropped with it
     let detached: Vec<Tensor> = inputs.iter().map(|t| t.detach()).collect();
     let outputs: Vec<Tensor> = piece(&detached)?.iter().map(|t| t.detach()).collect();
-    let packed_in = pack(inputs)?;
-    let packed_out = pack(&outputs)?;
-    let op = Recompute {
-        piece,
-        in_shapes: inputs.iter().map(|t| t.shape().clone()).collect(),
-        out_shapes: outputs.iter().map(|t| t.shape().clone()).collect(),
-        packed_out: packed_out.clone(),
-    };
-    let out = packed_in.apply_op1_arc(Arc::new(Box::new(op)))?;
-    Ok(unpack(&out, &outputs.iter().map(|t| t.shape().clone()).collect::<Vec<_>>())?)
+    let in_shapes: Vec<Shape> = inputs.iter().map(|t| t.shape().clone()).collect();
+    let out_shapes: Vec<Shape> = outputs.iter().map(|t| t.shape().clone()).collect();
+    let backward_shapes = out_shapes.clone();
+    let packed = super::custom_grad::with_backward1(
+        "checkpoint",
+        &pack(inputs)?,
+        pack(&outputs)?,
+        Box::new(move |arg, grad| recompute_backward(&piece, arg, grad, &in_shapes, &backward_shapes)),
+    )?;
+    Ok(unpack(&packed, &out_shapes)?)
 }
 
 fn pack(ts: &[Tensor]) -> Result<Tensor> {
@@ -74,71 +75,50 @@ fn unpack(packed: &Tensor, shapes: &[Shape]) -> Result<Vec<Tensor>> {
         .collect()
 }
 
-struct Recompute {
-    piece: Piece,
-    in_shapes: Vec<Shape>,
-    out_shapes: Vec<Shape>,
-    /// the forward's outputs, handed back by `cpu_fwd`
-    packed_out: Tensor,
-}
-
-impl CustomOp1 for Recompute {
-    fn name(&self) -> &'static str {
-        "checkpoint"
-    }
-
-    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (storage, layout) = self.packed_out.storage_and_layout();
-        let candle_core::Storage::Cpu(cpu) = &*storage else { candle_core::bail!("checkpoint: CPU tensors only") };
-        if !(layout.is_contiguous() && layout.start_offset() == 0) {
-            candle_core::bail!("checkpoint: packed outputs must be contiguous");
+/// The backward of a checkpointed piece: runs it again with a graph on the saved (packed) inputs, back-propagates the
+/// outputs' gradients through it, returns the inputs' gradients and sinks the parameters'.
+fn recompute_backward(piece: &Piece, arg: &Tensor, grad_res: &Tensor, in_shapes: &[Shape], out_shapes: &[Shape]) -> Result<Option<Tensor>> {
+    let inputs: Vec<Var> = unpack(&arg.detach(), in_shapes)?.iter().map(Var::from_tensor).collect::<Result<_>>()?;
+    let tensors: Vec<Tensor> = inputs.iter().map(|v| v.as_tensor().clone()).collect();
+    let outputs = piece(&tensors).map_err(|e| candle_core::Error::Msg(format!("checkpoint recompute: {e:#}")))?;
+    let grads_out = unpack(&grad_res.detach(), out_shapes)?;
+    let mut inner: Option<Tensor> = None;
+    for (o, g) in outputs.iter().zip(&grads_out) {
+        if !o.track_op() {
+            continue;
         }
-        Ok((cpu.clone(), self.packed_out.shape().clone()))
+        let term = (o * g)?.sum_all()?;
+        inner = Some(match inner {
+            Some(acc) => (acc + term)?,
+            None => term,
+        });
     }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        let inputs: Vec<Var> = unpack(&arg.detach(), &self.in_shapes)?.iter().map(Var::from_tensor).collect::<Result<_>>()?;
-        let tensors: Vec<Tensor> = inputs.iter().map(|v| v.as_tensor().clone()).collect();
-        let outputs = (self.piece)(&tensors).map_err(|e| candle_core::Error::Msg(format!("checkpoint recompute: {e:#}")))?;
-        let grads_out = unpack(&grad_res.detach(), &self.out_shapes)?;
-        let mut inner: Option<Tensor> = None;
-        for (o, g) in outputs.iter().zip(&grads_out) {
-            if !o.track_op() {
-                continue;
-            }
-            let term = (o * g)?.sum_all()?;
-            inner = Some(match inner {
-                Some(acc) => (acc + term)?,
-                None => term,
-            });
+    let Some(inner) = inner else { return Ok(None) };
+    let mut grads = inner.backward()?;
+    let g_inputs: Vec<Tensor> = inputs
+        .iter()
+        .zip(in_shapes)
+        .map(|(v, s)| match grads.remove(v.as_tensor()) {
+            // candle's gradients can carry a graph (an operand of their op is tracked): detached, they do not
+            // keep the recomputed activations alive
+            Some(g) => Ok(g.detach()),
+            None => Tensor::zeros(s.clone(), arg.dtype(), arg.device()),
+        })
+        .collect::<Result<_>>()?;
+    // everything else the recompute reached is a parameter of the piece
+    SINK.with(|sink| -> Result<()> {
+        let mut sink = sink.borrow_mut();
+        for id in grads.get_ids().copied().collect::<Vec<_>>() {
+            let g = grads.get_id(id).expect("listed id").detach();
+            let total = match sink.remove(&id) {
+                Some(prev) => (prev + g)?,
+                None => g,
+            };
+            sink.insert(id, total);
         }
-        let Some(inner) = inner else { return Ok(None) };
-        let mut grads = inner.backward()?;
-        let g_inputs: Vec<Tensor> = inputs
-            .iter()
-            .zip(&self.in_shapes)
-            .map(|(v, s)| match grads.remove(v.as_tensor()) {
-                // candle's gradients can carry a graph (an operand of their op is tracked): detached, they do not
-                // keep the recomputed activations alive
-                Some(g) => Ok(g.detach()),
-                None => Tensor::zeros(s.clone(), arg.dtype(), arg.device()),
-            })
-            .collect::<Result<_>>()?;
-        // everything else the recompute reached is a parameter of the piece
-        SINK.with(|sink| -> Result<()> {
-            let mut sink = sink.borrow_mut();
-            for id in grads.get_ids().copied().collect::<Vec<_>>() {
-                let g = grads.get_id(id).expect("listed id").detach();
-                let total = match sink.remove(&id) {
-                    Some(prev) => (prev + g)?,
-                    None => g,
-                };
-                sink.insert(id, total);
-            }
-            Ok(())
-        })?;
-        Ok(Some(pack(&g_inputs)?))
-    }
+        Ok(())
+    })?;
+    Ok(Some(pack(&g_inputs)?))
 }
 
 #[cfg(test)]

@@ -7,6 +7,8 @@ pub mod backbone;
 pub mod blas;
 pub mod block;
 pub mod checkpoint;
+pub mod custom_grad;
+pub mod dispatch;
 pub mod camera;
 pub mod dinov2;
 pub mod dpt;

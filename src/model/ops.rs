@@ -7,6 +7,7 @@ use rayon::prelude::*;
 use std::sync::{Arc, OnceLock};
 
 use super::blas::{self, gemm_into, Precision, Threads};
+use super::dispatch::{cpu_kernels, enter_cpu_kernel};
 use super::winograd::{self, Conv3x3, Tiling};
 
 /// LayerNorm over the last dimension with an explicit epsilon (DA3 mixes 1e-6 and 1e-5).
@@ -58,6 +59,7 @@ impl CustomOp3 for AddScaled {
     }
 
     fn cpu_fwd(&self, sx: &CpuStorage, lx: &Layout, sy: &CpuStorage, ly: &Layout, ss: &CpuStorage, ls: &Layout) -> Result<(CpuStorage, Shape)> {
+        enter_cpu_kernel("add-scaled")?;
         let (x, y, s) = (contiguous_slice::<f32>(sx, lx, "add_scaled")?, contiguous_slice::<f32>(sy, ly, "add_scaled")?, contiguous_slice::<f32>(ss, ls, "add_scaled")?);
         let dim = s.len();
         if dim == 0 || x.len() != y.len() || lx.shape().dims().last() != Some(&dim) {
@@ -119,7 +121,7 @@ pub(crate) fn bf16_product(ts: &[&Tensor]) -> bool {
 }
 
 fn untracked_cpu_f32(ts: &[&Tensor]) -> bool {
-    ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
+    ts.iter().all(|t| cpu_kernels(t.device()) && t.dtype() == DType::F32 && !t.track_op())
 }
 
 /// `x[m, k] · weightᵀ + bias` in f32 through [`blas::gemm_into`]: its bands of rows keep both cores busy (candle's
@@ -133,6 +135,7 @@ impl CustomOp3 for F32Linear {
     }
 
     fn cpu_fwd(&self, sx: &CpuStorage, lx: &Layout, sw: &CpuStorage, lw: &Layout, sb: &CpuStorage, lb: &Layout) -> Result<(CpuStorage, Shape)> {
+        enter_cpu_kernel("f32-linear")?;
         let x = contiguous_slice::<f32>(sx, lx, "linear")?;
         let (w, bias) = (contiguous_slice::<f32>(sw, lw, "linear")?, contiguous_slice::<f32>(sb, lb, "linear")?);
         let ((m, k), (n, kw)) = (lx.shape().dims2()?, lw.shape().dims2()?);
@@ -162,6 +165,7 @@ impl candle_core::CustomOp1 for Bf16Linear<'_> {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        enter_cpu_kernel("bf16-linear")?;
         let x = contiguous_slice::<f32>(s, l, "bf16 linear")?;
         let (m, k) = l.shape().dims2()?;
         if k != self.k {
@@ -198,7 +202,7 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
 /// rounded value); candle's own unary kernel is single-threaded scalar libm and was 9-12 % of a ViT block here.
 /// Other devices and dtypes use candle's kernel. Differentiable.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+    if cpu_kernels(x.device()) && x.dtype() == candle_core::DType::F32 {
         x.contiguous()?.apply_op1(ParallelGeluErf)
     } else {
         x.gelu_erf()
@@ -223,6 +227,7 @@ impl candle_core::CustomOp1 for ParallelGeluErf {
     }
 
     fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        enter_cpu_kernel("parallel-gelu-erf")?;
         let candle_core::CpuStorage::F32(data) = storage else { candle_core::bail!("parallel gelu: f32 only") };
         let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("parallel gelu: contiguous input only") };
         let src = &data[start..end];
@@ -564,7 +569,7 @@ impl Conv2d {
     }
 
     fn forward_with(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        if !(x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)) {
+        if !(cpu_kernels(x.device()) && matches!(x.dtype(), DType::F32 | DType::F64)) {
             let y = self.forward_candle(x)?;
             return if relu { y.relu() } else { Ok(y) };
         }
@@ -1028,6 +1033,7 @@ impl CustomOp2 for ConvOp {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        enter_cpu_kernel(self.op_name())?;
         self.cpu_fwd_any((s1, l1), (s2, l2), None)
     }
 
@@ -1051,6 +1057,7 @@ impl CustomOp3 for ConvOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        enter_cpu_kernel(self.op_name())?;
         self.cpu_fwd_any((s1, l1), (s2, l2), Some((s3, l3)))
     }
 

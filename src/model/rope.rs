@@ -66,7 +66,7 @@ impl RopeTables {
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
         // One fused parallel pass on the CPU (the composed form below is ten serial elementwise passes,
         // ~8 % of a DA3-LARGE backbone); the composed form keeps gradients for tracked tensors.
-        if x.device().is_cpu() && x.dtype() == DType::F32 && !x.track_op() {
+        if crate::model::dispatch::cpu_kernels(x.device()) && x.dtype() == DType::F32 && !x.track_op() {
             return x.contiguous()?.apply_op3_no_bwd(&self.cos, &self.sin, &FusedRope);
         }
         self.apply_composed(x)
@@ -103,6 +103,7 @@ impl candle_core::CustomOp3 for FusedRope {
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use candle_core::CpuStorage;
         use rayon::prelude::*;
+        crate::model::dispatch::enter_cpu_kernel("fused-rope-2d")?;
         let (x, cos, sin) = (
             contiguous_slice::<f32>(x, lx, "fused rope")?,
             contiguous_slice::<f32>(cos, lc, "fused rope")?,

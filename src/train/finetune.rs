@@ -128,6 +128,9 @@ pub struct FinetuneConfig {
     pub keep_checkpoints: usize,
     pub val_every: usize,
     pub renderer: RendererChoice,
+    /// the wgpu adapter (`#N`, `pci:ID` or a name; see `splat_wgpu::AdapterChoice`); `None`: `SPLAT_WGPU_ADAPTER`,
+    /// else the GPU of a CUDA `device`, else the best adapter
+    pub render_adapter: Option<String>,
     pub sh_degree: usize,
     pub seed: u64,
     pub resume: bool,
@@ -202,12 +205,26 @@ fn load_trainee(cfg: &FinetuneConfig) -> Result<Trainee> {
     Ok(Trainee { model, vars, config_json })
 }
 
-/// The rasterizer backend a `--renderer` choice gives (auto: the GPU adapter, else the CPU with a warning).
-pub fn make_renderer(choice: RendererChoice) -> Result<RasterBackend> {
+/// The rasterizer backend a `--renderer` choice gives (auto: the GPU adapter, else the CPU with a warning), on the
+/// adapter `adapter` names, else the one `SPLAT_WGPU_ADAPTER` names, else the physical GPU of a CUDA `device` (so each
+/// rank of a data-parallel run rasterizes on its own GPU), else the best one.
+pub fn make_renderer(choice: RendererChoice, device: &Device, adapter: Option<&str>) -> Result<RasterBackend> {
+    let gpu = || -> Result<splat_wgpu::Renderer> {
+        let chosen = match adapter {
+            Some(a) => Some(splat_wgpu::AdapterChoice::parse(a)),
+            None if std::env::var_os(splat_wgpu::gpu::ADAPTER_ENV).is_some_and(|v| !v.is_empty()) => None,
+            None => crate::pipeline::same_gpu_adapter(device)?,
+        };
+        let r = splat_wgpu::Renderer::with_config(&splat_wgpu::RendererConfig { adapter: chosen, ..Default::default() })?;
+        if !device.is_cpu() {
+            eprintln!("rasterizing on {} (pci {})", r.adapter_name(), r.pci_bus_id());
+        }
+        Ok(r)
+    };
     Ok(match choice {
         RendererChoice::Cpu => RasterBackend::CpuF32,
-        RendererChoice::Gpu => RasterBackend::Gpu(Arc::new(splat_wgpu::Renderer::new()?)),
-        RendererChoice::Auto => match splat_wgpu::Renderer::new() {
+        RendererChoice::Gpu => RasterBackend::Gpu(Arc::new(gpu()?)),
+        RendererChoice::Auto => match gpu() {
             Ok(r) => RasterBackend::Gpu(Arc::new(r)),
             Err(e) => {
                 eprintln!("warning: no GPU adapter ({e:#}); rendering on the CPU");
@@ -397,7 +414,7 @@ pub fn run_distributed(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn Inte
     } else {
         None
     };
-    let objective = agree(world, lpips.transpose().and_then(|lpips| Ok((lpips, make_renderer(cfg.renderer)?))), "setting up the objective")
+    let objective = agree(world, lpips.transpose().and_then(|lpips| Ok((lpips, make_renderer(cfg.renderer, &cfg.device, cfg.render_adapter.as_deref())?))), "setting up the objective")
         .map(|(lpips, backend)| Objective {
             weights: cfg.weights,
             renderer: SplatRenderer { backend, options: Default::default(), width: 0, height: 0 },

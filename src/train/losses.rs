@@ -45,13 +45,11 @@ pub fn huber(pred: &Tensor, target: &Tensor, delta: f64) -> Result<Tensor> {
 pub fn camera_loss(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     let (v, k) = pred.dims2()?;
     ensure!(k == 9 && target.dims() == [v, 9], "camera loss needs [V, 9] encodings, got {:?} and {:?}", pred.dims(), target.dims());
-    let dot = (pred.narrow(1, 3, 4)? * target.narrow(1, 3, 4)?)?.sum(1)?.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
-    let mut sign = Vec::with_capacity(v * 9);
-    for d in dot {
-        let s = if d < 0.0 { -1.0 } else { 1.0 };
-        sign.extend([1.0, 1.0, 1.0, s, s, s, s, 1.0, 1.0]);
-    }
-    let sign = Tensor::from_vec(sign, (v, 9), pred.device())?.to_dtype(pred.dtype())?;
+    // on the tensors' device (no host round trip): +1 where the quaternions agree (dot >= 0), else -1; a constant
+    let dot = (pred.narrow(1, 3, 4)? * target.narrow(1, 3, 4)?)?.sum_keepdim(1)?.detach();
+    let q_sign = (dot.ge(0f64)?.to_dtype(pred.dtype())? * 2.0)?.affine(1.0, -1.0)?;
+    let ones = |n: usize| Tensor::ones((v, n), pred.dtype(), pred.device());
+    let sign = Tensor::cat(&[ones(3)?, q_sign.broadcast_as((v, 4))?.contiguous()?, ones(2)?], 1)?;
     huber(pred, &(target * sign)?, HUBER_DELTA)
 }
 

@@ -31,6 +31,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, DType, Device, Layout, Result, Sh
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
+use crate::model::dispatch::{cpu_kernels, enter_cpu_kernel};
 use crate::model::ops::{contiguous_slice, host_vec, one, zero, Conv2d};
 
 /// Environment variable naming the folder with `alex.safetensors` / `vgg.safetensors`.
@@ -296,7 +297,33 @@ impl Lpips {
 
 /// Max-pool 2D (no padding, floor mode), differentiable with argmax routing. `x`: [N, C, H, W].
 pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(MaxPool2d { k: kernel, s: stride })
+    if cpu_kernels(x.device()) {
+        x.contiguous()?.apply_op1(MaxPool2d { k: kernel, s: stride })
+    } else {
+        max_pool2d_generic(x, kernel, stride)
+    }
+}
+
+/// The same max-pool from candle ops (every device): the k² taps of each window side by side, a mask on the first
+/// maximum of each window (row-major, as the CPU kernel's ties; NaN is not special here), the value selected through
+/// it, so autograd routes the gradient to that one tap.
+fn max_pool2d_generic(x: &Tensor, k: usize, s: usize) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let (ho, wo) = MaxPool2d { k, s }.out_hw(h, w)?;
+    let every = |first: usize, n: usize| Tensor::arange_step(first as u32, (first + (n - 1) * s + 1) as u32, s as u32, x.device());
+    let mut taps = Vec::with_capacity(k * k);
+    for ky in 0..k {
+        let rows = x.index_select(&every(ky, ho)?, 2)?;
+        for kx in 0..k {
+            taps.push(rows.index_select(&every(kx, wo)?, 3)?);
+        }
+    }
+    let windows = Tensor::stack(&taps, 4)?; // [N, C, Ho, Wo, k²]
+    let plain = windows.detach();
+    let is_max = plain.broadcast_eq(&plain.max_keepdim(4)?)?;
+    let maxima_so_far = is_max.to_dtype(DType::F32)?.cumsum(4)?;
+    let first = (maxima_so_far.eq(1f64)? * is_max)?;
+    first.where_cond(&windows, &windows.zeros_like()?)?.sum(4)
 }
 
 struct MaxPool2d {
@@ -332,6 +359,7 @@ impl MaxPool2d {
     }
 
     fn fwd<T: WithDType>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        enter_cpu_kernel("lpips-max-pool2d")?;
         let (n, c, h, w) = l.shape().dims4()?;
         let (ho, wo) = self.out_hw(h, w)?;
         let x = contiguous_slice::<T>(s, l, "lpips max_pool2d")?;
@@ -387,7 +415,20 @@ impl CustomOp1 for MaxPool2d {
 
 /// Unit-normalises [N, C, H, W] over channels: `x / (sqrt(Σ_c x²) + 1e-10)` (`lpips.normalize_tensor`).
 pub fn normalize_channels(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(NormalizeChannels)
+    if cpu_kernels(x.device()) {
+        x.contiguous()?.apply_op1(NormalizeChannels)
+    } else {
+        normalize_channels_generic(x)
+    }
+}
+
+/// The same normalisation from candle ops (every device). The squared norm is floored at a tiny value before the
+/// square root, whose derivative would be infinite at 0: for an all-zero vector the norm's term of the gradient is
+/// then 0, as in the CPU kernel, and the floor's root (1e-150 in f64, 1e-18 in f32) is far below `NORM_EPS`.
+fn normalize_channels_generic(x: &Tensor) -> Result<Tensor> {
+    let floor = if x.dtype() == DType::F64 { 1e-300 } else { 1e-36 };
+    let norm = x.sqr()?.sum_keepdim(1)?.maximum(floor)?.sqrt()?;
+    x.broadcast_div(&(norm + NORM_EPS)?)
 }
 
 struct NormalizeChannels;
@@ -410,6 +451,7 @@ impl NormalizeChannels {
     }
 
     fn fwd<T: WithDType>(s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        enter_cpu_kernel("lpips-normalize-channels")?;
         let (n, c, h, w) = l.shape().dims4()?;
         let x = contiguous_slice::<T>(s, l, "lpips normalize")?;
         let hw = h * w;
@@ -555,6 +597,42 @@ mod tests {
         let dir = std::env::temp_dir().join("nodrift3r-lpips-no-such-dir");
         let err = Lpips::load(Net::Vgg, &dir, DType::F32, &Device::Cpu).unwrap_err().to_string();
         assert!(err.contains("vgg.safetensors") && err.contains(FETCH_SCRIPT) && err.contains(WEIGHTS_ENV), "{err}");
+    }
+
+    /// The device-generic twins (what a CUDA tensor runs) give the CPU kernels' values and gradients, including
+    /// tied windows (quantised input, overlapping 3x3/s2 windows) and all-zero feature vectors.
+    #[test]
+    fn generic_twins_match_the_cpu_kernels() {
+        let mut rng = StdRng::seed_from_u64(21);
+        let grad_of = |f: &dyn Fn(&Tensor) -> Tensor, x: &Tensor, probe: &Tensor| {
+            let v = Var::from_tensor(x).unwrap();
+            let out = f(v.as_tensor());
+            let g = (&out * probe).unwrap().sum_all().unwrap().backward().unwrap();
+            (vec_of(&out), vec_of(g.get(v.as_tensor()).expect("no gradient reached the input")))
+        };
+        for (k, s) in [(2, 2), (3, 2)] {
+            let q: Vec<f64> = (0..2 * 3 * 9 * 11).map(|_| (rng.random::<f64>() * 3.0).floor() / 3.0).collect();
+            let x = Tensor::from_vec(q, (2, 3, 9, 11), &Device::Cpu).unwrap();
+            let probe = randn(&mut rng, max_pool2d(&x, k, s).unwrap().dims(), 1.0);
+            let (kv, kg) = grad_of(&|t| max_pool2d(t, k, s).unwrap(), &x, &probe);
+            let (gv, gg) = grad_of(&|t| max_pool2d_generic(t, k, s).unwrap(), &x, &probe);
+            assert_eq!(kv, gv, "max-pool k{k} s{s}: values");
+            // (overlapping windows add their gradients in another order)
+            let worst = kg.iter().zip(&gg).map(|(a, b)| (a - b).abs()).fold(0f64, f64::max);
+            assert!(worst <= 1e-12, "max-pool k{k} s{s}: gradients differ by {worst:e}");
+        }
+        let mut x = vec_of(&randn(&mut rng, &[2, 5, 3, 4], 1.0));
+        for c in 0..5 {
+            x[c * 12 + 7] = 0.0; // image 0, pixel 7: an all-zero feature vector
+        }
+        let x = Tensor::from_vec(x, (2, 5, 3, 4), &Device::Cpu).unwrap();
+        let probe = randn(&mut rng, &[2, 5, 3, 4], 1.0);
+        let (kv, kg) = grad_of(&|t| normalize_channels(t).unwrap(), &x, &probe);
+        let (gv, gg) = grad_of(&|t| normalize_channels_generic(t).unwrap(), &x, &probe);
+        for (a, b) in kv.iter().zip(&gv).chain(kg.iter().zip(&gg)) {
+            assert!((a - b).abs() <= 1e-12 * a.abs().max(1.0), "normalize: kernel {a} vs generic {b}");
+        }
+        assert!(kg.iter().all(|g| g.is_finite()) && gg[7].abs() > 1e6, "the zero vector's gradient is g / eps");
     }
 
     #[test]

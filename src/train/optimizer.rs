@@ -110,12 +110,11 @@ impl AdamW {
     /// One update with each group's learning rate multiplied by `lr_factor`, after scaling every gradient by
     /// `grad_scale` (e.g. 1/accumulation steps) and clipping the global norm to `max_norm` (`None`: no clipping).
     pub fn step(&mut self, grads: &Gradients, lr_factor: f64, grad_scale: f64, max_norm: Option<f64>) -> Result<StepStats> {
-        let mut sq = 0f64;
-        for s in &self.slots {
-            if let Some(g) = grads.get(&s.name) {
-                sq += g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
-            }
-        }
+        // one sum per tensor on its device, then one copy of all of them to the host (the step's one sync: the
+        // norm decides the clipping), added in slot order as before
+        let sums: Vec<Tensor> =
+            self.slots.iter().filter_map(|s| grads.get(&s.name)).map(|g| g.to_dtype(DType::F64)?.sqr()?.sum_all()).collect::<candle_core::Result<_>>()?;
+        let sq: f64 = if sums.is_empty() { 0.0 } else { Tensor::stack(&sums, 0)?.to_vec1::<f64>()?.iter().sum() };
         let grad_norm = sq.sqrt() * grad_scale;
         if !grad_norm.is_finite() {
             let bad: Vec<&str> = self

@@ -1,5 +1,7 @@
-//! The differentiable rendering op: splat-wgpu's forward and backward as a candle `CustomOp2`, so a loss on
-//! rendered pixels back-propagates with `loss.backward()` into the Gaussians and the cameras.
+//! The differentiable rendering op: splat-wgpu's forward and backward as a candle op (a device-generic
+//! [`custom_grad`](crate::model::custom_grad) pass-through), so a loss on rendered pixels back-propagates with
+//! `loss.backward()` into the Gaussians and the cameras, from tensors on any device: the inputs are copied to the
+//! host once per forward, the image and the gradients back to the inputs' device.
 //!
 //! Inputs: the Gaussians packed as `[N, 11 + 3K]` (mean 3, quaternion wxyz 4, linear scale 3, activated opacity 1,
 //! SH [K, 3] coefficient-major) and the cameras' world-to-camera matrices `[V, 3, 4]`. Intrinsics and the image size
@@ -14,10 +16,10 @@
 use std::sync::{Arc, Mutex};
 
 use anyhow::{ensure, Result};
-use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
+use candle_core::{DType, Tensor};
 use rayon::prelude::*;
 use splat_wgpu::cpu::ForwardState;
+use crate::model::custom_grad::with_backward2;
 use splat_wgpu::{CameraOf, GaussiansOf, OutputGradsOf, Real, RenderOptions, Renderer};
 
 /// Output channels per pixel: r, g, b, alpha, alpha-weighted depth.
@@ -97,8 +99,17 @@ impl SplatRenderer {
         ensure!(gaussians.dtype() == w2c.dtype(), "Gaussians ({:?}) and cameras ({:?}) differ in dtype", gaussians.dtype(), w2c.dtype());
         ensure!(self.width > 0 && self.height > 0, "empty render size");
         self.options.validate()?;
-        let op = RenderOp { cfg: self.clone(), intrinsics: intrinsics.to_vec(), sh_degree, state: Mutex::new(None) };
-        Ok(gaussians.contiguous()?.apply_op2_arc(&w2c.contiguous()?, Arc::new(Box::new(op)))?)
+        let op = Arc::new(RenderOp { cfg: self.clone(), intrinsics: intrinsics.to_vec(), sh_degree, state: Mutex::new(None) });
+        // The bridge: both inputs come to the host once (from any device), the rasterizer runs on its own backend,
+        // and the image goes back to the inputs' device; the backward brings the image gradient over the same way.
+        let (gaussians, w2c) = (gaussians.contiguous()?, w2c.contiguous()?);
+        let packed = host_f64(&gaussians)?;
+        let cams = host_f64(&w2c)?;
+        let image = op.forward(packed, cams).map_err(msg)?;
+        let shape = (v, self.height, self.width, RENDER_CHANNELS);
+        let value = to_device(image, shape, gaussians.dtype(), gaussians.device())?;
+        let backward = move |g: &Tensor, c: &Tensor, grad: &Tensor| op.backward(g, c, grad);
+        Ok(with_backward2("splat-render", &gaussians, &w2c, value, Box::new(backward))?)
     }
 }
 
@@ -114,16 +125,28 @@ struct RenderOp {
     cfg: SplatRenderer,
     intrinsics: Vec<Intrinsics>,
     sh_degree: u32,
-    state: Mutex<Option<Kept>>,
+    /// the forward's rasterizer state and its host copies of the packed Gaussians and the w2c matrices
+    state: Mutex<Option<(Kept, Vec<f64>, Vec<f64>)>>,
 }
 
-fn host_f64(storage: &CpuStorage, layout: &Layout) -> candle_core::Result<Vec<f64>> {
-    let (a, b) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("render op: non-contiguous input".into()))?;
-    Ok(match storage {
-        CpuStorage::F64(d) => d[a..b].to_vec(),
-        CpuStorage::F32(d) => d[a..b].iter().map(|&x| x as f64).collect(),
-        _ => candle_core::bail!("render op: f32 or f64 inputs only"),
-    })
+/// A tensor's values on the host in f64: the one device-to-host copy of each rasterizer input, made in the
+/// tensor's own dtype (an f32 tensor moves 4 bytes a value) and widened on the host.
+fn host_f64(t: &Tensor) -> candle_core::Result<Vec<f64>> {
+    let flat = t.detach().flatten_all()?;
+    match t.dtype() {
+        DType::F64 => flat.to_vec1::<f64>(),
+        DType::F32 => Ok(flat.to_vec1::<f32>()?.into_iter().map(f64::from).collect()),
+        dt => candle_core::bail!("render op: f32 or f64 inputs only, got {dt:?}"),
+    }
+}
+
+/// Host values as a tensor of `dtype` on `device`: narrowed on the host, so the host-to-device copy moves the
+/// tensor's own width.
+fn to_device<S: Into<candle_core::Shape>>(values: Vec<f64>, shape: S, dtype: DType, device: &candle_core::Device) -> candle_core::Result<Tensor> {
+    match dtype {
+        DType::F32 => Tensor::from_vec(values.into_iter().map(|v| v as f32).collect::<Vec<f32>>(), shape, device),
+        _ => Tensor::from_vec(values, shape, device)?.to_dtype(dtype),
+    }
 }
 
 fn unpack<T: Real>(p: &[f64], sh_degree: u32) -> GaussiansOf<T> {
@@ -243,32 +266,20 @@ fn accumulate<T: Real>(packed: &mut [f64], cam: &mut [f64], gr: &splat_wgpu::Gra
     }
 }
 
-fn to_storage(v: Vec<f64>, dtype: DType) -> CpuStorage {
-    match dtype {
-        DType::F64 => CpuStorage::F64(v),
-        _ => CpuStorage::F32(v.into_iter().map(|x| x as f32).collect()),
-    }
-}
-
 fn msg(e: anyhow::Error) -> candle_core::Error {
     candle_core::Error::Msg(format!("render op: {e:#}"))
 }
 
-impl CustomOp2 for RenderOp {
-    fn name(&self) -> &'static str {
-        "splat-render"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let packed = host_f64(s1, l1)?;
-        let w2c = host_f64(s2, l2)?;
+impl RenderOp {
+    /// Renders every view from host copies of the inputs: the pixels, view-major [V, H, W, 5]; keeps the state.
+    fn forward(&self, packed: Vec<f64>, w2c: Vec<f64>) -> anyhow::Result<Vec<f64>> {
         let (out, kept) = match &self.cfg.backend {
             RasterBackend::CpuF64 => {
-                let (o, st) = self.cpu_forward(&unpack::<f64>(&packed, self.sh_degree), &w2c).map_err(msg)?;
+                let (o, st) = self.cpu_forward(&unpack::<f64>(&packed, self.sh_degree), &w2c)?;
                 (o, Kept::F64(st))
             }
             RasterBackend::CpuF32 => {
-                let (o, st) = self.cpu_forward(&unpack::<f32>(&packed, self.sh_degree), &w2c).map_err(msg)?;
+                let (o, st) = self.cpu_forward(&unpack::<f32>(&packed, self.sh_degree), &w2c)?;
                 (o, Kept::F32(st))
             }
             RasterBackend::Gpu(r) => {
@@ -276,25 +287,23 @@ impl CustomOp2 for RenderOp {
                 let mut out = Vec::new();
                 let mut kept = Vec::with_capacity(self.views());
                 for v in 0..self.views() {
-                    let (img, st) = r.render_keep(&g, &self.camera::<f32>(&w2c, v), &self.cfg.options).map_err(msg)?;
+                    let (img, st) = r.render_keep(&g, &self.camera::<f32>(&w2c, v), &self.cfg.options)?;
                     write_pixels(&mut out, &img);
                     kept.push(st);
                 }
                 (out, Kept::Gpu(kept))
             }
         };
-        *self.state.lock().unwrap() = Some(kept);
-        let shape = Shape::from((self.views(), self.cfg.height, self.cfg.width, RENDER_CHANNELS));
-        Ok((to_storage(out, s1.dtype()), shape))
+        *self.state.lock().unwrap_or_else(|e| e.into_inner()) = Some((kept, packed, w2c));
+        Ok(out)
     }
 
-    fn bwd(&self, gaussians: &Tensor, w2c: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let packed = gaussians.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
-        let cams = w2c.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
-        let g_out = grad_res.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+    fn backward(&self, gaussians: &Tensor, w2c: &Tensor, grad_res: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let g_out = host_f64(grad_res)?;
         let k = splat_wgpu::sh_coeffs(self.sh_degree);
         let npix = self.cfg.width * self.cfg.height;
-        let kept = self.state.lock().unwrap().take().ok_or_else(|| candle_core::Error::Msg("render op: backward without forward state".into()))?;
+        let taken = self.state.lock().unwrap_or_else(|e| e.into_inner()).take();
+        let (kept, packed, cams) = taken.ok_or_else(|| candle_core::Error::Msg("render op: backward without forward state".into()))?;
         let mut g_packed = vec![0f64; packed.len()];
         let mut g_cam = vec![0f64; cams.len()];
         match kept {
@@ -310,7 +319,7 @@ impl CustomOp2 for RenderOp {
         }
         // The rasterizer must not turn finite image gradients into non-finite parameter gradients: say where it did.
         if g_out.iter().all(|v| v.is_finite()) {
-            let width = packed.len() / gaussians.dim(0)?;
+            let width = packed.len() / gaussians.dim(0)?.max(1);
             if let Some(i) = g_packed.iter().position(|v| !v.is_finite()) {
                 let n = i / width;
                 let bad = g_packed.chunks(width).filter(|c| c.iter().any(|v| !v.is_finite())).count();
@@ -323,10 +332,11 @@ impl CustomOp2 for RenderOp {
                 candle_core::bail!("render op: non-finite camera gradient {g_cam:?}");
             }
         }
+        // the gradients go back to the inputs' device (the bridge's host-to-device copy)
         let dt = gaussians.dtype();
         let dev = gaussians.device();
-        let gg = Tensor::from_vec(g_packed, gaussians.dims(), dev)?.to_dtype(dt)?;
-        let gc = Tensor::from_vec(g_cam, w2c.dims(), dev)?.to_dtype(dt)?;
+        let gg = to_device(g_packed, gaussians.dims(), dt, dev)?;
+        let gc = to_device(g_cam, w2c.dims(), dt, dev)?;
         Ok((Some(gg), Some(gc)))
     }
 }

@@ -69,6 +69,7 @@ pub fn small_config(out: &Path, data: &Path, steps: usize) -> FinetuneConfig {
         keep_checkpoints: 2,
         val_every: 0,
         renderer: RendererChoice::Cpu,
+        render_adapter: None,
         sh_degree: 0,
         seed: 5,
         resume: false,

@@ -2,8 +2,8 @@
 use anyhow::{anyhow, bail, Context as _, Result};
 use wgpu::util::DeviceExt;
 
-/// Environment variable that picks an adapter: a case-insensitive substring of the adapter's name or of its
-/// backend ("vulkan", "gl", "metal", "dx12").
+/// Environment variable that picks an adapter: `#N` (its index), `pci:DOMAIN:BUS:DEVICE.FUNCTION`, or a
+/// case-insensitive substring of the adapter's name or of its backend ("vulkan", "gl", "metal", "dx12").
 pub const ADAPTER_ENV: &str = "SPLAT_WGPU_ADAPTER";
 /// Set to 1 to ignore native float atomics and use the compare-and-swap loop (for testing that path).
 pub const NO_FLOAT_ATOMICS_ENV: &str = "SPLAT_WGPU_NO_FLOAT_ATOMICS";
@@ -86,10 +86,60 @@ fn padded_size(bytes: u64) -> u64 {
 
 fn describe(a: &wgpu::Adapter) -> String {
     let i = a.get_info();
-    format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type)
+    let pci = if i.device_pci_bus_id.is_empty() { String::new() } else { format!(", pci {}", i.device_pci_bus_id) };
+    format!("{} ({:?}, {:?}{pci})", i.name, i.backend, i.device_type)
 }
 
-fn pick_adapter(instance: &wgpu::Instance, want: Option<&str>) -> Result<wgpu::Adapter> {
+/// Which adapter to use, as `SPLAT_WGPU_ADAPTER` or [`RendererConfig::adapter`] spell it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum AdapterChoice {
+    /// `#N` or `N`: the N-th adapter in wgpu's enumeration order (the order the error messages list).
+    Index(usize),
+    /// `pci:DOMAIN:BUS:DEVICE.FUNCTION` (hexadecimal, e.g. `pci:0000:3b:00.0`): the adapter on that PCI bus id, which
+    /// is how a CUDA device and its Vulkan adapter are matched (names are shared by identical GPUs; ids are not).
+    PciBusId(String),
+    /// Anything else: a case-insensitive substring of the adapter's name or backend.
+    Name(String),
+}
+
+impl AdapterChoice {
+    pub fn parse(s: &str) -> Self {
+        let t = s.trim();
+        if let Ok(i) = t.trim_start_matches('#').parse::<usize>() {
+            return Self::Index(i);
+        }
+        match t.strip_prefix("pci:") {
+            Some(id) => Self::PciBusId(normalise_pci_bus_id(id)),
+            None => Self::Name(t.to_string()),
+        }
+    }
+
+    fn matches(&self, index: usize, info: &wgpu::AdapterInfo) -> bool {
+        match self {
+            Self::Index(i) => *i == index,
+            Self::PciBusId(id) => !info.device_pci_bus_id.is_empty() && normalise_pci_bus_id(&info.device_pci_bus_id) == *id,
+            Self::Name(n) => {
+                let w = n.to_lowercase();
+                info.name.to_lowercase().contains(&w) || format!("{:?}", info.backend).to_lowercase().contains(&w)
+            }
+        }
+    }
+}
+
+/// `DOMAIN:BUS:DEVICE.FUNCTION` in lower case with the domain at 4 digits (CUDA and Vulkan differ in both).
+pub fn normalise_pci_bus_id(id: &str) -> String {
+    let id = id.trim().to_lowercase();
+    match id.split(':').collect::<Vec<_>>()[..] {
+        [domain, bus, devfn] => {
+            let domain = u32::from_str_radix(domain, 16).map(|d| format!("{d:04x}")).unwrap_or_else(|_| domain.to_string());
+            format!("{domain}:{bus}:{devfn}")
+        }
+        [bus, devfn] => format!("0000:{bus}:{devfn}"),
+        _ => id,
+    }
+}
+
+fn pick_adapter(instance: &wgpu::Instance, want: Option<&AdapterChoice>) -> Result<wgpu::Adapter> {
     let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
     let install_hint = "no usable GPU adapter was found. On a machine without a GPU install Mesa's software Vulkan \
                         driver (Debian/Ubuntu: `apt-get install libvulkan1 mesa-vulkan-drivers`), or use the CPU \
@@ -98,14 +148,12 @@ fn pick_adapter(instance: &wgpu::Instance, want: Option<&str>) -> Result<wgpu::A
         bail!("{install_hint}");
     }
     if let Some(want) = want {
-        let w = want.to_lowercase();
-        let names: Vec<String> = adapters.iter().map(describe).collect();
+        let names: Vec<String> = adapters.iter().enumerate().map(|(i, a)| format!("#{i} {}", describe(a))).collect();
         return adapters
             .into_iter()
-            .find(|a| {
-                let i = a.get_info();
-                i.name.to_lowercase().contains(&w) || format!("{:?}", i.backend).to_lowercase().contains(&w)
-            })
+            .enumerate()
+            .find(|(i, a)| want.matches(*i, &a.get_info()))
+            .map(|(_, a)| a)
             .ok_or_else(|| anyhow!("adapter {want:?} (from {ADAPTER_ENV} or RendererConfig) matches no adapter; available: {}", names.join("; ")));
     }
     // Prefer real GPUs, then anything that is not the GL fallback (no float atomics, slower), in that order.
@@ -125,11 +173,18 @@ fn pick_adapter(instance: &wgpu::Instance, want: Option<&str>) -> Result<wgpu::A
     adapters.into_iter().next().ok_or_else(|| anyhow!("{install_hint}"))
 }
 
+/// Every adapter wgpu finds, as `#N name (backend, type, pci id)`: the indices `AdapterChoice::Index` takes.
+pub fn list_adapters() -> Vec<String> {
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+    adapters.iter().enumerate().map(|(i, a)| format!("#{i} {}", describe(a))).collect()
+}
+
 /// How to set up a [`crate::Renderer`].
 #[derive(Clone, Debug, Default)]
 pub struct RendererConfig {
-    /// Substring of the adapter's name or backend; None reads `SPLAT_WGPU_ADAPTER`, else picks the best.
-    pub adapter: Option<String>,
+    /// Which adapter: None reads `SPLAT_WGPU_ADAPTER` (parsed by [`AdapterChoice::parse`]), else picks the best.
+    pub adapter: Option<AdapterChoice>,
     /// Never use native float atomics (the backward pass then uses a compare-and-swap loop).
     pub disable_float_atomics: bool,
     /// Pretend the device's storage-buffer binding limit is this many bytes (testing the splitting paths).
@@ -139,8 +194,8 @@ pub struct RendererConfig {
 impl Context {
     pub fn new(cfg: &RendererConfig) -> Result<Self> {
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-        let want = cfg.adapter.clone().or_else(|| std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty()));
-        let adapter = pick_adapter(&instance, want.as_deref())?;
+        let want = cfg.adapter.clone().or_else(|| std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty()).map(|s| AdapterChoice::parse(&s)));
+        let adapter = pick_adapter(&instance, want.as_ref())?;
         let info = adapter.get_info();
         let no_atomics = cfg.disable_float_atomics || std::env::var(NO_FLOAT_ATOMICS_ENV).map(|v| v == "1").unwrap_or(false);
         let native = !no_atomics && adapter.features().contains(wgpu::Features::SHADER_FLOAT32_ATOMIC);

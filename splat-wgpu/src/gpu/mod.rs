@@ -2,7 +2,7 @@
 mod context;
 mod render;
 
-pub use context::{RendererConfig, ADAPTER_ENV, NO_FLOAT_ATOMICS_ENV};
+pub use context::{list_adapters, normalise_pci_bus_id, AdapterChoice, RendererConfig, ADAPTER_ENV, NO_FLOAT_ATOMICS_ENV};
 pub use render::GpuForward;
 
 use crate::types::{Camera, Gaussians, Gradients, OutputGrads, RenderOptions, RenderOutput};
@@ -14,7 +14,7 @@ pub struct Renderer {
 }
 
 impl Renderer {
-    /// Picks an adapter (`SPLAT_WGPU_ADAPTER` = substring of its name or backend, else the best one) and
+    /// Picks an adapter (`SPLAT_WGPU_ADAPTER`: `#N`, `pci:ID` or a substring of its name or backend; else the best) and
     /// builds the pipelines. Fails with an installation hint when there is no adapter.
     pub fn new() -> Result<Self> {
         Self::with_config(&RendererConfig::default())
@@ -27,6 +27,11 @@ impl Renderer {
     /// "name (backend)" of the adapter in use.
     pub fn adapter_name(&self) -> String {
         format!("{} ({:?}, {:?})", self.ctx.info.name, self.ctx.info.backend, self.ctx.info.device_type)
+    }
+
+    /// The adapter's PCI bus id (`DOMAIN:BUS:DEVICE.FUNCTION`), empty where the driver gives none (lavapipe).
+    pub fn pci_bus_id(&self) -> String {
+        self.ctx.info.device_pci_bus_id.clone()
     }
 
     /// Whether the backward pass uses native float atomics (else a compare-and-swap loop).

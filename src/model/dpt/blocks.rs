@@ -14,7 +14,7 @@ pub fn upsample_bilinear_ac(x: &Tensor, h: usize, w: usize, mode: UpsampleMode) 
     // candle's own op has no backward: a tracked input always takes the differentiable form
     let mode = if x.track_op() { UpsampleMode::Matmul } else { mode };
     match mode {
-        UpsampleMode::Native if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 => {
+        UpsampleMode::Native if crate::model::dispatch::cpu_kernels(x.device()) && x.dtype() == candle_core::DType::F32 => {
             x.contiguous()?.apply_op1_no_bwd(&ParallelBilinear { h, w })
         }
         // candle's identity shortcut copies the raw buffer, so hand it a contiguous tensor.
@@ -55,6 +55,7 @@ impl candle_core::CustomOp1 for ParallelBilinear {
 
     fn cpu_fwd(&self, s: &candle_core::CpuStorage, l: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use rayon::prelude::*;
+        crate::model::dispatch::enter_cpu_kernel("parallel-bilinear-align-corners")?;
         let src = crate::model::ops::contiguous_slice::<f32>(s, l, "bilinear upsample")?;
         let (n, c, hi, wi) = l.shape().dims4()?;
         let (h, w) = (self.h, self.w);
@@ -469,7 +470,7 @@ pub(super) fn run_chunked(
 ) -> anyhow::Result<(Vec<Tensor>, Option<Trace>)> {
     let n = check_feats(feats, cfg.dim_in)?;
     let g = ImageGeom::new(ph, pw, h, w, cfg.patch_size)?;
-    let recompute = !traced && feats[0].track_op() && feats[0].device().is_cpu();
+    let recompute = !traced && feats[0].track_op();
     let chunk = if recompute { 1 } else { cfg.chunk_size };
     chunked(n, chunk, |s0, len| {
         let views = narrow_all(feats, s0, len)?;

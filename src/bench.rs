@@ -2,6 +2,9 @@
 //! peak resident memory of each configuration. Compare with `scripts/bench_reference.py`, run on the
 //! same machine with the same threads.
 
+/// The `bench` command: its clap arguments and the function that runs them.
+pub mod cli;
+
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use std::time::{Duration, Instant};
@@ -172,7 +175,7 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
     net.rgc = Some(rgc);
     let (backend, vars) = crate::weights::Trainable::new(RandomWeights::new(0, 0.02));
     let model = Da3Model::new(backend.var_builder(candle_core::DType::F32, device), &ModelConfig::Single(net))?;
-    let lpips = crate::train::lpips::Lpips::load_default(crate::train::lpips::Net::Vgg, device).ok();
+    let lpips = crate::lpips::Lpips::load_default(crate::lpips::Net::Vgg, device).ok();
     if lpips.is_none() {
         eprintln!("LPIPS weights not installed (scripts/fetch_lpips_weights.sh): timing without the LPIPS term");
     }

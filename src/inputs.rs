@@ -10,7 +10,8 @@ use crate::progress::Stage;
 pub mod scene;
 pub mod video;
 
-pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "bmp", "tif", "tiff", "webp"];
+/// Kept at its old path; the list lives with the image loader (`data::formats` searches for the same files).
+pub use crate::preprocess::IMAGE_EXTENSIONS;
 
 fn has_image_extension(p: &Path) -> bool {
     p.extension()

@@ -9,6 +9,9 @@
 //! - `export`     — npz / cameras.json / ply writers
 //! - `view`       — the local web viewer (`nodrift3r view`)
 //! - `hugepages`  — the binary's allocator (large blocks on transparent huge pages)
+pub mod atomic_file;
+pub mod cli;
+pub mod device;
 pub mod model;
 pub mod config;
 pub mod weights;
@@ -22,6 +25,7 @@ pub mod bench;
 pub mod hugepages;
 pub mod pipeline;
 pub mod render;
+pub mod lpips;
 pub mod train;
 pub mod data;
 pub mod eval;

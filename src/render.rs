@@ -1,6 +1,9 @@
 //! `nodrift3r render`: Gaussian scenes (`.ply`) to images through splat-wgpu, for the cameras of a
 //! `cameras.json` and/or an orbit around the scene (frames plus an animated GIF).
 
+/// The `render` command: its clap arguments and the function that runs them.
+pub mod cli;
+
 use crate::geometry::quantile::quantile;
 use anyhow::{bail, Context, Result};
 use image::{codecs::gif::GifEncoder, Delay, Frame, ImageBuffer, Luma, Rgb, RgbImage, RgbaImage};

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use nodrift3r::train::lpips::{default_weights_dir, Lpips, Net};
+use nodrift3r::lpips::{default_weights_dir, Lpips, Net};
 
 const BATCHES: [&str; 3] = ["sq", "rect", "odd"];
 

@@ -13,7 +13,7 @@ use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
 use nodrift3r::eval::image_metrics::{self, ImageEvaluator, LpipsMetric, RgbImageF64, SsimOptions};
 use nodrift3r::eval::pose_metrics::{self, PairConvention, PairError};
 use nodrift3r::export::cameras::{CameraFile, CameraRecord};
-use nodrift3r::train::lpips::{default_weights_dir, Net};
+use nodrift3r::lpips::{default_weights_dir, Net};
 use serde_json::Value;
 
 fn fixture(rel: &str) -> PathBuf {

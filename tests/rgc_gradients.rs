@@ -14,7 +14,7 @@ use nodrift3r::model::rgc_init::init_checkpoint;
 use nodrift3r::train::losses::LossWeights;
 use nodrift3r::train::objective::{Clip, Objective, RenderIntrinsics};
 use nodrift3r::train::render_op::{Intrinsics, RasterBackend, SplatRenderer};
-use nodrift3r::train::lpips::{Lpips, Net};
+use nodrift3r::lpips::{Lpips, Net};
 use nodrift3r::weights::{RandomWeights, StrictLoader, TrainableVars};
 use splat_wgpu::RenderOptions;
 

@@ -9,7 +9,6 @@ use std::path::PathBuf;
 use nalgebra::{Matrix3, Matrix4};
 
 pub mod dataset;
-pub mod clip;
 pub mod formats;
 pub mod synthetic;
 

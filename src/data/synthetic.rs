@@ -4,6 +4,9 @@
 //! of every pixel (the rendered surface's; the box it approximates is known analytically, `exact_depth`).
 //! Deterministic from the seed.
 
+/// The `synthesize` command: its clap arguments and the function that runs them.
+pub mod cli;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};

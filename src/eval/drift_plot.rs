@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use image::RgbImage;
 use plotters::prelude::*;
 
-use super::benchmark::{summarise, ModelResult, Summary};
+use super::results::{summarise, ModelResult, Summary};
 use crate::export::write_atomically;
 
 const COLOURS: [RGBColor; 6] =

@@ -10,7 +10,7 @@
 //!   and averaged; then the mean over the three channels. Both sides must be at least 11 pixels. The sums are done
 //!   in numpy's order (the symmetric correlation of `NI_Correlate1D`, numpy's pairwise summation), so the values
 //!   agree with scikit-image to a few ulp.
-//! - LPIPS v0.1 through [`crate::train::lpips::Lpips`], which takes images in [0,1] and maps them to [-1,1] itself
+//! - LPIPS v0.1 through [`crate::lpips::Lpips`], which takes images in [0,1] and maps them to [-1,1] itself
 //!   (the package's `normalize=True`). AlexNet needs sides of at least 31 pixels, VGG at least 16.
 
 use std::path::Path;
@@ -19,7 +19,7 @@ use anyhow::{bail, ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 
-use crate::train::lpips::{default_weights_dir, Lpips, Net};
+use crate::lpips::{default_weights_dir, Lpips, Net};
 
 /// An RGB image, row-major interleaved (`data[(y * width + x) * 3 + c]`), values nominally in [0,1].
 #[derive(Clone, Debug, PartialEq)]

@@ -6,6 +6,9 @@
 //! partners of different sizes are errors that name the files. Cameras are matched by `name`; the true file's
 //! order is the order of the views (its first camera is the "first view").
 
+/// The `metrics` command: its clap arguments and the function that runs them.
+pub mod cli;
+
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -17,7 +20,7 @@ use serde_json::{json, Map, Value};
 use super::image_metrics::{mean_metrics, ImageEvaluator, ImageMetrics, RgbImageF64};
 use super::pose_metrics::{pose_metrics, PoseMetrics};
 use crate::export::cameras::read_cameras;
-use crate::inputs::IMAGE_EXTENSIONS;
+use crate::preprocess::IMAGE_EXTENSIONS;
 
 #[derive(Clone, Debug, Default)]
 pub struct MetricsOptions {

@@ -11,26 +11,11 @@ pub mod scene_files;
 pub mod splat;
 pub mod spz;
 
-use anyhow::{Context, Result};
-use std::path::{Path, PathBuf};
+use anyhow::Result;
 
-/// `dir/.name.tmp-<pid>`: same filesystem as the destination, so the rename is atomic.
-pub fn temp_path(dest: &Path) -> PathBuf {
-    let name = dest.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    dest.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
-}
-
-/// Runs `write` against a temporary path and renames it to `dest` on success.
-pub fn write_atomically(dest: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let tmp = temp_path(dest);
-    let result = write(&tmp).and_then(|_| {
-        std::fs::rename(&tmp, dest).with_context(|| format!("cannot move {} into place", dest.display()))
-    });
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.with_context(|| format!("failed to write {}", dest.display()))
-}
+/// The temporary-name-then-rename writer every export goes through (it lives below `export`, in [`crate::atomic_file`],
+/// because the model and training checkpoints use it too).
+pub use crate::atomic_file::{temp_path, write_atomically};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ExportFormat {

@@ -151,6 +151,16 @@ pub(crate) unsafe fn gemm_into<T: WithDType>(
     )
 }
 
+/// The dtype-generic 0 (fills, accumulators) and 1 (the `alpha` of a plain product), for the CPU kernels built on
+/// [`gemm_into`] (`ops`, `winograd`, the LPIPS convolutions).
+pub(crate) fn zero<T: WithDType>() -> T {
+    T::from_f64(0.0)
+}
+
+pub(crate) fn one<T: WithDType>() -> T {
+    T::from_f64(1.0)
+}
+
 /// Fewest rows of a band worth its own rhs packing (below it gemm splits the product itself).
 const MIN_ROWS_PER_WORKER: usize = 64;
 

@@ -6,7 +6,7 @@ use candle_nn::VarBuilder;
 use rayon::prelude::*;
 use std::sync::{Arc, OnceLock};
 
-use super::blas::{self, gemm_into, Precision, Threads};
+use super::blas::{self, gemm_into, one, zero, Precision, Threads};
 use super::dispatch::{cpu_kernels, enter_cpu_kernel};
 use super::winograd::{self, Conv3x3, Tiling};
 
@@ -633,10 +633,6 @@ pub(crate) fn host_vec<T: WithDType>(t: &Tensor) -> Result<Vec<T>> {
     t.flatten_all()?.to_vec1::<T>()
 }
 
-pub(crate) fn zero<T: WithDType>() -> T {
-    T::from_f64(0.0)
-}
-
 /// The f32 view of a `T` slice, for the bf16 paths (only taken for f32: empty otherwise).
 fn f32_slice<T: WithDType>(v: &[T]) -> &[f32] {
     if T::DTYPE == DType::F32 {
@@ -645,10 +641,6 @@ fn f32_slice<T: WithDType>(v: &[T]) -> &[f32] {
     } else {
         &[]
     }
-}
-
-pub(crate) fn one<T: WithDType>() -> T {
-    T::from_f64(1.0)
 }
 
 /// The convolution as a candle custom op over (x, weight[, bias]), f32 / f64 on the CPU (see [`Conv2d`]).

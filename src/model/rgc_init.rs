@@ -12,6 +12,9 @@
 //!   opacity logit, 2 (α ≈ 0.88). With `colour_residual` on, such a head starts with pixel-sized, opaque Gaussians of
 //!   the pixels' own colours: it renders its input views from step 0.
 
+/// The `rgc-init` command: its clap arguments and the function that runs them.
+pub mod cli;
+
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -22,7 +25,7 @@ use serde_json::{json, Value};
 
 use super::dpt::GsDpt;
 use crate::config::{HeadKind, ModelConfig, RgcConfig};
-use crate::export::write_atomically;
+use crate::atomic_file::write_atomically;
 use crate::weights::{resolve_model, KeyRecorder};
 
 /// Opacity logit bias of a fresh Gaussian head.

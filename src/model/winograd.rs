@@ -14,8 +14,7 @@
 use candle_core::WithDType;
 use rayon::prelude::*;
 
-use super::blas::{gemm_into, Threads};
-use super::ops::zero;
+use super::blas::{gemm_into, zero, Threads};
 
 /// Bytes of one block of transformed input tiles (and of its products): bounds the scratch memory, and keeps
 /// a block's operands in cache between the transforms and the products.

@@ -15,6 +15,10 @@ use image::{DynamicImage, ImageBuffer, ImageFormat, ImageReader, Rgb, RgbImage};
 use std::io::Cursor;
 use std::path::Path;
 
+/// File extensions (lower case) of the image files a folder of views or a scene's image folder is searched for;
+/// `load_rgb8` itself sniffs the format from the content.
+pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "bmp", "tif", "tiff", "webp"];
+
 pub fn load_rgb8(path: &Path) -> Result<RgbImage> {
     let shown = path.display();
     let bytes = std::fs::read(path).with_context(|| format!("cannot open image file {shown}"))?;

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use std::fmt;
 use std::str::FromStr;
 
-pub use load::{load_rgb8, to_rgb8_like_pil};
+pub use load::{load_rgb8, to_rgb8_like_pil, IMAGE_EXTENSIONS};
 
 /// The reference's `PATCH_SIZE`: both output sides are multiples of it.
 pub const PATCH: usize = 14;

@@ -9,6 +9,9 @@
 //! [`run_distributed`] is the same loop as one rank of a data-parallel world (`train::distributed`): each rank
 //! draws its share of the step's clips, the gradients are summed over the ranks, and every rank takes the step.
 
+/// The `finetune` command: its clap arguments and the function that runs them.
+pub mod cli;
+
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -20,7 +23,7 @@ use rand::Rng;
 use serde_json::json;
 
 use super::distributed::{agree, Collective, SingleProcess};
-use super::lpips::{Lpips, Net};
+use crate::lpips::{Lpips, Net};
 use super::objective::{Clip, Objective, RenderIntrinsics, Targets};
 use super::optimizer::{accumulate, named_gradients, AdamW, Gradients, Group, LrSchedule};
 use super::render_op::{RasterBackend, SplatRenderer};
@@ -28,7 +31,7 @@ use super::report::{plot_curves, register_fonts, save_validation, StepLog, StepR
 use super::state::{self, step_rng, CheckpointState};
 use super::viewpoints::{IntervalSource, ViewpointSchedule};
 use crate::config::ModelConfig;
-use crate::data::clip::{load_clip, sample_clip, ClipFrames, ClipTensors};
+use super::clip::{load_clip, sample_clip, ClipFrames, ClipTensors};
 use crate::data::Scene;
 use crate::export::write_atomically;
 use crate::model::checkpoint::backward;
@@ -213,7 +216,7 @@ pub fn make_renderer(choice: RendererChoice, device: &Device, adapter: Option<&s
         let chosen = match adapter {
             Some(a) => Some(splat_wgpu::AdapterChoice::parse(a)),
             None if std::env::var_os(splat_wgpu::gpu::ADAPTER_ENV).is_some_and(|v| !v.is_empty()) => None,
-            None => crate::pipeline::same_gpu_adapter(device)?,
+            None => crate::device::same_gpu_adapter(device)?,
         };
         let r = splat_wgpu::Renderer::with_config(&splat_wgpu::RendererConfig { adapter: chosen, ..Default::default() })?;
         if !device.is_cpu() {
@@ -317,20 +320,327 @@ fn sync_from_main(world: &dyn Collective, vars: &TrainableVars, opt: &mut AdamW,
 /// `OUT/init/` when rank 0 made an RGC model of a DA3 one there. After every step the ranks agree on whether each
 /// succeeded, so an error on one rank stops all of them at the same step. The summary's `last` record is rank 0's
 /// on rank 0 (other ranks report their own first clip of the step in it).
+///
+/// The loop is the paper's recipe step by step; `world` is handed to [`Training::set_up`] once and every collective
+/// goes through it from there.
 pub fn run_distributed(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn IntervalOracle, world: &dyn Collective) -> Result<FinetuneSummary> {
-    ensure!(!scenes.is_empty(), "the dataset has no scenes");
-    ensure!(cfg.steps > 0, "--steps must be positive");
-    ensure!(cfg.accumulate >= 1, "--accumulate must be at least 1");
-    ensure!(cfg.save_every >= 1, "--save-every must be at least 1");
-    let (rank, size) = (world.rank(), world.world_size());
-    ensure!(size >= 1 && rank < size, "rank {rank} in a world of {size}");
-    let main = world.is_main();
-    let ckpt_root = cfg.out.join("checkpoints");
+    let mut run = Training::set_up(cfg, scenes, oracle, world)?;
+    for step in run.start..cfg.steps {
+        let t0 = Instant::now();
+        // this rank's clips: each drawn by Dual-Frequency Viewpoint Scheduling (scene, view count, interval g(t)),
+        // L = L_rgb + λ_cam·L_cam + λ_ray·L_ray evaluated on it and back-propagated, the gradients accumulated
+        let mut batch = run.accumulate_clips(step)?;
+        // the world's sums of the gradients and loss terms (nothing to do in one process)
+        run.sum_over_world(step, &mut batch)?;
+        // one AdamW step on the mean over the world's W·A clips (warm-up + cosine, global-norm clip)
+        let record = run.optimizer_step(step, &batch, t0)?;
+        // rank 0: log, validation image, checkpoint
+        run.write_step(step, record, &batch)?;
+    }
+    run.finish()
+}
+
+/// One rank's run from [`Training::set_up`] to [`Training::finish`]: the world it runs in, the model with its
+/// optimizer and objective, and (rank 0) the outputs.
+struct Training<'a> {
+    cfg: &'a FinetuneConfig,
+    scenes: &'a [Scene],
+    oracle: &'a dyn IntervalOracle,
+    world: &'a dyn Collective,
+    rank: usize,
+    size: usize,
+    main: bool,
+    ckpt_root: PathBuf,
+    trainee: Trainee,
+    opt: AdamW,
+    /// the trained parameters by name (the optimizer's), and their variables for the backward
+    trained: Vec<(String, candle_core::Var)>,
+    trained_vars: Vec<candle_core::Var>,
+    /// the settings a resume must share (`run_fingerprint`), stored in every checkpoint
+    fingerprint: serde_json::Value,
+    objective: Objective,
+    schedule: LrSchedule,
+    /// the first step this run takes (after a resumed checkpoint's)
+    start: usize,
+    /// rank 0's log.jsonl
+    log: Option<StepLog>,
+    /// rank 0: every record of the run; the other ranks: the last step's
+    records: Vec<StepRecord>,
+    bar: Option<indicatif::ProgressBar>,
+    /// the newest checkpoint, named in the message of a failed step
+    last_good: Option<PathBuf>,
+    warned_missing: bool,
+    /// clips per step over the world (W·A)
+    clips: f64,
+}
+
+/// One step's clips: their gradients and loss terms, this rank's until [`Training::sum_over_world`], the world's
+/// after it.
+struct StepBatch {
+    grads: Gradients,
+    /// loss, rgb, mse, lpips, cam, ray, summed over the clips
+    sums: [f64; 6],
+    /// whether any clip had an lpips, cam, ray term
+    has: [bool; 3],
+    /// context-view PSNR, summed over the clips
+    psnr: f64,
+    /// the step's first clip (its draw, tensors and rendered views), for the record and the validation image
+    first: Option<(Draw, ClipTensors, Tensor)>,
+}
+
+impl<'a> Training<'a> {
+    /// Everything before the first step, the ranks in step: rank 0 sets up `OUT` and every rank checks it runs rank
+    /// 0's options; the model (rank 0 first); the optimizer; the step to start at (a checkpoint's, whose weights and
+    /// moments then reach every rank); rank 0's log; the objective (LPIPS and the rasterizer).
+    fn set_up(cfg: &'a FinetuneConfig, scenes: &'a [Scene], oracle: &'a dyn IntervalOracle, world: &'a dyn Collective) -> Result<Self> {
+        ensure!(!scenes.is_empty(), "the dataset has no scenes");
+        ensure!(cfg.steps > 0, "--steps must be positive");
+        ensure!(cfg.accumulate >= 1, "--accumulate must be at least 1");
+        ensure!(cfg.save_every >= 1, "--save-every must be at least 1");
+        let (rank, size) = (world.rank(), world.world_size());
+        ensure!(size >= 1 && rank < size, "rank {rank} in a world of {size}");
+        let main = world.is_main();
+        let ckpt_root = cfg.out.join("checkpoints");
+        prepare_output(cfg, world, &ckpt_root)?;
+        let trainee = load_trainee_on_every_rank(cfg, world)?;
+        let mut opt = optimizer(cfg, &trainee.vars)?;
+        let trained = opt.params();
+        let trained_vars: Vec<candle_core::Var> = trained.iter().map(|(_, v)| v.clone()).collect();
+        let fingerprint = run_fingerprint(cfg, size);
+        let start = resume(cfg, world, &ckpt_root, &trainee.vars, &mut opt, &fingerprint)?;
+        let opened = if main {
+            StepLog::open(&cfg.out.join("log.jsonl"), Some(start.saturating_sub(1)).filter(|_| start > 0)).map(|(l, r)| (Some(l), r))
+        } else {
+            Ok((None, Vec::new()))
+        };
+        let (log, records) = agree(world, opened, "opening the log on rank 0")?;
+        let objective = objective(cfg, world)?;
+        let schedule = LrSchedule { warmup: cfg.warmup, total: cfg.steps, final_factor: cfg.final_lr_factor };
+        let bar = if main { progress_bar(cfg.steps, start) } else { None };
+        let last_good = if main { state::list(&ckpt_root).ok().and_then(|mut l| l.pop()).map(|(_, p)| p) } else { None };
+        Ok(Self {
+            cfg,
+            scenes,
+            oracle,
+            world,
+            rank,
+            size,
+            main,
+            ckpt_root,
+            trainee,
+            opt,
+            trained,
+            trained_vars,
+            fingerprint,
+            objective,
+            schedule,
+            start,
+            log,
+            records,
+            bar,
+            last_good,
+            warned_missing: false,
+            clips: (size * cfg.accumulate) as f64,
+        })
+    }
+
+    /// The newest checkpoint, for the message of a failed step.
+    fn kept(&self) -> String {
+        self.last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into())
+    }
+
+    /// This rank's `cfg.accumulate` clips of step `step` ([`Training::train_on_clip`] each); then the ranks agree on
+    /// whether every clip of every rank succeeded.
+    fn accumulate_clips(&self, step: usize) -> Result<StepBatch> {
+        let mut batch = StepBatch { grads: Gradients::new(), sums: [0f64; 6], has: [false; 3], psnr: 0.0, first: None };
+        let outcome = (0..self.cfg.accumulate).try_for_each(|micro| self.train_on_clip(step, micro, &mut batch));
+        agree(self.world, outcome, &format!("step {step}; stopped. Last good checkpoint: {}", self.kept()))?;
+        Ok(batch)
+    }
+
+    /// Micro-step `micro` of step `step`: the clip the viewpoint schedule draws, the objective on it, and its
+    /// gradients (through the checkpointed network and the rasterizer) and loss terms added to `batch`.
+    fn train_on_clip(&self, step: usize, micro: usize, batch: &mut StepBatch) -> Result<()> {
+        let (cfg, rank) = (self.cfg, self.rank);
+        // Dual-Frequency Viewpoint Scheduling: the overlap curriculum's g(t) clipped at g_max, or (second half) the
+        // small-interval replay
+        let draw = draw_clip(cfg, self.scenes, self.oracle, step, shard_sub(rank, cfg.accumulate, micro))?;
+        let scene = &self.scenes[draw.scene];
+        let clip = load_clip(scene, &draw.frames, cfg.res, cfg.resize, DType::F32, &cfg.device)?;
+        let on_rank = if self.size > 1 { format!(" (rank {rank})") } else { String::new() };
+        // L = L_rgb + λ_cam·L_cam + λ_ray·L_ray: context views rendered from the predicted cameras, targets from their
+        // true ones. A diverged model fails either here (e.g. non-finite cameras reach the rasterizer) or in the loss
+        let terms = self.objective.evaluate(&self.trainee.model, &as_objective_clip(&clip), &RenderIntrinsics::Predicted).map_err(|e| {
+            anyhow::anyhow!(
+                "step {step} failed on scene `{}` (frames {:?}){on_rank}: {e:#}; stopped. Last good checkpoint: {}",
+                scene.name,
+                draw.frames.context,
+                self.kept()
+            )
+        })?;
+        let total = scalar(&terms.total)?;
+        if !total.is_finite() {
+            bail!(
+                "step {step}: the loss is {total} on scene `{}` (frames {:?}){on_rank}; stopped. Last good checkpoint: {}",
+                scene.name,
+                draw.frames.context,
+                self.kept()
+            );
+        }
+        let store = backward(&terms.total, &self.trained_vars)?;
+        accumulate(&mut batch.grads, named_gradients(&store, &self.trained))?;
+        let opt_val = |t: &Option<Tensor>| -> Result<Option<f64>> { t.as_ref().map(scalar).transpose() };
+        let (lp, cam, ray) = (opt_val(&terms.lpips)?, opt_val(&terms.cam)?, opt_val(&terms.ray)?);
+        let mse = scalar(&terms.mse)?;
+        batch.sums[0] += total;
+        batch.sums[1] += cfg.weights.mse * mse + cfg.weights.lpips * lp.unwrap_or(0.0);
+        batch.sums[2] += mse;
+        for (i, v) in [lp, cam, ray].into_iter().enumerate() {
+            if let Some(v) = v {
+                batch.sums[3 + i] += v;
+                batch.has[i] = true;
+            }
+        }
+        batch.psnr += psnr_of(&terms.rendered.narrow(0, 0, terms.context_views)?, &clip.rgb)?;
+        if micro == 0 {
+            batch.first = Some((draw, clip, terms.rendered));
+        }
+        Ok(())
+    }
+
+    /// In a world of several ranks: the world's loss terms (summed in rank order), and which parameters got a
+    /// gradient anywhere (a rank whose clips gave one none joins the sum with zeros, so every rank reduces the same
+    /// tensors), then the gradients' sum.
+    fn sum_over_world(&self, step: usize, batch: &mut StepBatch) -> Result<()> {
+        if self.size > 1 {
+            let mut stats: Vec<f64> = batch.sums.to_vec();
+            stats.extend(batch.has.iter().map(|&h| h as u8 as f64));
+            stats.push(batch.psnr);
+            stats.extend(self.trained.iter().map(|(n, _)| batch.grads.contains_key(n) as u8 as f64));
+            self.world.all_reduce_stats(&mut stats)?;
+            batch.sums.copy_from_slice(&stats[..6]);
+            batch.has.iter_mut().zip(&stats[6..9]).for_each(|(h, &s)| *h = s > 0.0);
+            batch.psnr = stats[9];
+            for ((name, var), &got) in self.trained.iter().zip(&stats[10..]) {
+                if got > 0.0 && !batch.grads.contains_key(name) {
+                    batch.grads.insert(name.clone(), var.as_tensor().zeros_like()?);
+                }
+            }
+            self.world.all_reduce_sum(&mut batch.grads).with_context(|| format!("step {step}: summing the gradients over the world"))?;
+        }
+        Ok(())
+    }
+
+    /// AdamW (backbone and heads groups) on the gradients scaled by 1/(W·A), at the step's warm-up + cosine learning
+    /// rate, clipped to `cfg.clip_grad`; the step's record.
+    fn optimizer_step(&mut self, step: usize, batch: &StepBatch, t0: Instant) -> Result<StepRecord> {
+        let cfg = self.cfg;
+        if self.main && !self.warned_missing {
+            let missing = self.opt.missing_gradients(&batch.grads);
+            if !missing.is_empty() {
+                eprintln!("note: {} trained tensors get no gradient from this objective (e.g. `{}`)", missing.len(), missing[0]);
+            }
+            self.warned_missing = true;
+        }
+        let factor = self.schedule.factor(step);
+        let stepped = self.opt.step(&batch.grads, factor, 1.0 / self.clips, cfg.clip_grad);
+        let stats = stepped.map_err(|e| {
+            let scene = batch.first.as_ref().map(|(d, _, _)| self.scenes[d.scene].name.as_str()).unwrap_or("?");
+            let kept = self.kept();
+            anyhow::anyhow!("step {step} on scene `{scene}`: {e:#}; stopped. Last good checkpoint: {kept}")
+        })?;
+        let n = self.clips;
+        let (draw, _, _) = batch.first.as_ref().expect("at least one micro-step");
+        Ok(StepRecord {
+            step,
+            loss: batch.sums[0] / n,
+            rgb: batch.sums[1] / n,
+            mse: batch.sums[2] / n,
+            lpips: batch.has[0].then(|| batch.sums[3] / n),
+            cam: batch.has[1].then(|| batch.sums[4] / n),
+            ray: batch.has[2].then(|| batch.sums[5] / n),
+            psnr: batch.psnr / n,
+            lr: cfg.lr * factor,
+            interval: draw.frames.interval,
+            interval_source: serde_json::to_value(draw.source)?.as_str().unwrap_or("").to_string(),
+            threshold: draw.threshold,
+            views: draw.frames.context.len(),
+            targets: draw.frames.targets.len(),
+            scene: self.scenes[draw.scene].name.clone(),
+            grad_norm: stats.grad_norm,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Rank 0's writes of step `step` ([`Training::write_on_main`]); the other ranks wait here (also around every
+    /// checkpoint), learn whether they failed, and keep the step's record and checkpoint name.
+    fn write_step(&mut self, step: usize, record: StepRecord, batch: &StepBatch) -> Result<()> {
+        let cfg = self.cfg;
+        let (_, clip, rendered) = batch.first.as_ref().expect("at least one micro-step");
+        let done = step + 1;
+        let save_due = done % cfg.save_every == 0 || done == cfg.steps;
+        let written = self.write_on_main(done, save_due, &record, clip, rendered);
+        agree(self.world, written, &format!("step {step}: writing the log or checkpoint on rank 0"))?;
+        if !self.main {
+            if save_due {
+                self.last_good = Some(self.ckpt_root.join(format!("step-{done:07}"))); // rank 0 wrote it (state::save's name)
+            }
+            self.records.clear();
+            self.records.push(record);
+        }
+        Ok(())
+    }
+
+    /// On rank 0 (the one with a log): the log line and progress, every `val_every` steps a validation image, and
+    /// when `save_due` a checkpoint and the curves. Nothing on the other ranks.
+    fn write_on_main(&mut self, done: usize, save_due: bool, record: &StepRecord, clip: &ClipTensors, rendered: &Tensor) -> Result<()> {
+        let cfg = self.cfg;
+        let Some(log) = self.log.as_mut() else { return Ok(()) };
+        log.append(record)?;
+        report_progress(&self.bar, record, cfg.steps);
+        self.records.push(record.clone());
+        if (cfg.val_every > 0 && done % cfg.val_every == 0) || done == cfg.steps {
+            let mut all = clip.rgb.clone();
+            if let Some(t) = &clip.targets {
+                all = Tensor::cat(&[all, t.rgb.clone()], 0)?;
+            }
+            save_validation(&clip.rgb, rendered, &all, &cfg.out.join("val").join(format!("step-{done}.png")))?;
+        }
+        if save_due {
+            let st = CheckpointState { step: done, seed: cfg.seed, run: self.fingerprint.clone() };
+            self.last_good = Some(state::save(&self.ckpt_root, &self.trainee.vars, &self.opt, &st, cfg.keep_checkpoints)?);
+            plot_curves(&self.records, &cfg.out.join("curves.png"))?;
+        }
+        Ok(())
+    }
+
+    /// After the last step: rank 0 writes `OUT/model/` and the final curves; the run's summary.
+    fn finish(self) -> Result<FinetuneSummary> {
+        let cfg = self.cfg;
+        if let Some(b) = &self.bar {
+            b.finish();
+        }
+        let model_dir = cfg.out.join("model");
+        let written = if self.main {
+            write_model(&model_dir, &self.trainee.vars, &self.trainee.config_json).and_then(|_| plot_curves(&self.records, &cfg.out.join("curves.png")))
+        } else {
+            Ok(())
+        };
+        agree(self.world, written, "writing the model on rank 0")?;
+        let start = self.start;
+        Ok(FinetuneSummary { steps_run: cfg.steps.saturating_sub(start), resumed_from: (start > 0).then_some(start), model_dir, last: self.records.last().cloned() })
+    }
+}
+
+/// Rank 0 creates `OUT` (and refuses one that holds checkpoints unless resuming); in a world of several ranks, every
+/// rank checks that it was started with rank 0's options.
+fn prepare_output(cfg: &FinetuneConfig, world: &dyn Collective, ckpt_root: &Path) -> Result<()> {
+    let (rank, size, main) = (world.rank(), world.world_size(), world.is_main());
     let setup = || -> Result<()> {
         if main {
             std::fs::create_dir_all(&cfg.out).with_context(|| format!("cannot create {}", cfg.out.display()))?;
             register_fonts();
-            if !cfg.resume && !state::list(&ckpt_root)?.is_empty() {
+            if !cfg.resume && !state::list(ckpt_root)?.is_empty() {
                 bail!("{} already holds checkpoints: pass --resume to continue that run, or choose another -o", ckpt_root.display());
             }
         }
@@ -346,21 +656,28 @@ pub fn run_distributed(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn Inte
             bail!("rank {r} was started with other training options than rank 0: start every rank with the same ones (only --rank differs)");
         }
     }
+    Ok(())
+}
 
-    // rank 0 first: it may have to make the RGC model under OUT/init/ that the others then load
-    let first = if main { load_trainee(cfg).map(Some) } else { Ok(None) };
+/// The model on every rank, rank 0 first: it may have to make the RGC model under OUT/init/ that the others then load.
+fn load_trainee_on_every_rank(cfg: &FinetuneConfig, world: &dyn Collective) -> Result<Trainee> {
+    let first = if world.is_main() { load_trainee(cfg).map(Some) } else { Ok(None) };
     let first = agree(world, first, "loading the model on rank 0")?;
     let loaded = match first {
         Some(t) => Ok(t),
         None => load_trainee(cfg),
     };
-    let trainee = agree(world, loaded, "loading the model")?;
+    agree(world, loaded, "loading the model")
+}
+
+/// AdamW over the parameters `cfg.freeze` leaves trained, in two groups: the backbone at `lr · backbone_lr_scale`,
+/// the heads at `lr`.
+fn optimizer(cfg: &FinetuneConfig, vars: &TrainableVars) -> Result<AdamW> {
     let groups = vec![
         Group { name: "backbone".into(), lr: cfg.lr * cfg.backbone_lr_scale, weight_decay: cfg.weight_decay },
         Group { name: "heads".into(), lr: cfg.lr, weight_decay: cfg.weight_decay },
     ];
-    let params: Vec<(String, candle_core::Var, usize)> = trainee
-        .vars
+    let params: Vec<(String, candle_core::Var, usize)> = vars
         .named()
         .into_iter()
         .filter(|(n, _)| match cfg.freeze {
@@ -374,14 +691,16 @@ pub fn run_distributed(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn Inte
         })
         .collect();
     ensure!(!params.is_empty(), "--freeze {:?} leaves nothing to train", cfg.freeze);
-    let mut opt = AdamW::new(params, groups)?;
-    let trained = opt.params();
-    let trained_vars: Vec<candle_core::Var> = trained.iter().map(|(_, v)| v.clone()).collect();
+    AdamW::new(params, groups)
+}
 
-    let fingerprint = run_fingerprint(cfg, size);
-    let restored = if main && cfg.resume { state::restore_latest(&ckpt_root, &trainee.vars, &mut opt) } else { Ok(None) };
+/// The step to start at: 0, or with `--resume` the step of rank 0's newest checkpoint (written by a run with the
+/// same `fingerprint`), restored into `vars` and `opt` on rank 0 and then handed to every rank.
+fn resume(cfg: &FinetuneConfig, world: &dyn Collective, ckpt_root: &Path, vars: &TrainableVars, opt: &mut AdamW, fingerprint: &serde_json::Value) -> Result<usize> {
+    let main = world.is_main();
+    let restored = if main && cfg.resume { state::restore_latest(ckpt_root, vars, opt) } else { Ok(None) };
     let restored = restored.and_then(|s| match s {
-        Some(s) if s.run != fingerprint => bail!(
+        Some(s) if s.run != *fingerprint => bail!(
             "{}: the checkpoint was written by a run with other settings ({}); resume with the same options",
             ckpt_root.display(),
             s.run
@@ -399,183 +718,26 @@ pub fn run_distributed(cfg: &FinetuneConfig, scenes: &[Scene], oracle: &dyn Inte
     let mut start = [resumed.as_ref().map(|s| s.step).unwrap_or(0) as f64];
     world.all_reduce_stats(&mut start)?; // only rank 0 contributes
     let start = start[0] as usize;
-    if size > 1 {
-        sync_from_main(world, &trainee.vars, &mut opt, start)?;
+    if world.world_size() > 1 {
+        sync_from_main(world, vars, opt, start)?;
     }
-    let opened = if main {
-        StepLog::open(&cfg.out.join("log.jsonl"), Some(start.saturating_sub(1)).filter(|_| start > 0)).map(|(l, r)| (Some(l), r))
-    } else {
-        Ok((None, Vec::new()))
-    };
-    let (mut log, mut records) = agree(world, opened, "opening the log on rank 0")?;
+    Ok(start)
+}
 
+/// The paper's objective `L = L_rgb + λ_cam·L_cam + λ_ray·L_ray` (`L_rgb = λ_mse·MSE + λ_lpips·LPIPS`) with its LPIPS
+/// network (when weighted) and rasterizer, on every rank.
+fn objective(cfg: &FinetuneConfig, world: &dyn Collective) -> Result<Objective> {
     let lpips = if cfg.weights.lpips > 0.0 {
         Some(Lpips::load_default(cfg.lpips_net, &cfg.device).context("the LPIPS term needs its weights (or pass --lpips-weight 0)"))
     } else {
         None
     };
-    let objective = agree(world, lpips.transpose().and_then(|lpips| Ok((lpips, make_renderer(cfg.renderer, &cfg.device, cfg.render_adapter.as_deref())?))), "setting up the objective")
+    agree(world, lpips.transpose().and_then(|lpips| Ok((lpips, make_renderer(cfg.renderer, &cfg.device, cfg.render_adapter.as_deref())?))), "setting up the objective")
         .map(|(lpips, backend)| Objective {
             weights: cfg.weights,
             renderer: SplatRenderer { backend, options: Default::default(), width: 0, height: 0 },
             lpips,
-        })?;
-    let schedule = LrSchedule { warmup: cfg.warmup, total: cfg.steps, final_factor: cfg.final_lr_factor };
-    let bar = if main { progress_bar(cfg.steps, start) } else { None };
-    let mut last_good = if main { state::list(&ckpt_root).ok().and_then(|mut l| l.pop()).map(|(_, p)| p) } else { None };
-    let mut warned_missing = false;
-    let clips = (size * cfg.accumulate) as f64;
-
-    for step in start..cfg.steps {
-        let t0 = Instant::now();
-        let mut grads = Gradients::new();
-        let mut sums = [0f64; 6]; // loss, rgb, mse, lpips, cam, ray
-        let mut has = [false; 3]; // lpips, cam, ray
-        let mut psnr = 0.0;
-        let mut first: Option<(Draw, ClipTensors, Tensor)> = None;
-        let kept = |last_good: &Option<PathBuf>| last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into());
-        let mut micro_steps = || -> Result<()> {
-            for micro in 0..cfg.accumulate {
-                let draw = draw_clip(cfg, scenes, oracle, step, shard_sub(rank, cfg.accumulate, micro))?;
-                let scene = &scenes[draw.scene];
-                let clip = load_clip(scene, &draw.frames, cfg.res, cfg.resize, DType::F32, &cfg.device)?;
-                let on_rank = if size > 1 { format!(" (rank {rank})") } else { String::new() };
-                // a diverged model fails either here (e.g. non-finite cameras reach the rasterizer) or in the loss
-                let terms = objective.evaluate(&trainee.model, &as_objective_clip(&clip), &RenderIntrinsics::Predicted).map_err(|e| {
-                    anyhow::anyhow!(
-                        "step {step} failed on scene `{}` (frames {:?}){on_rank}: {e:#}; stopped. Last good checkpoint: {}",
-                        scene.name,
-                        draw.frames.context,
-                        kept(&last_good)
-                    )
-                })?;
-                let total = scalar(&terms.total)?;
-                if !total.is_finite() {
-                    bail!(
-                        "step {step}: the loss is {total} on scene `{}` (frames {:?}){on_rank}; stopped. Last good checkpoint: {}",
-                        scene.name,
-                        draw.frames.context,
-                        kept(&last_good)
-                    );
-                }
-                let store = backward(&terms.total, &trained_vars)?;
-                accumulate(&mut grads, named_gradients(&store, &trained))?;
-                let opt_val = |t: &Option<Tensor>| -> Result<Option<f64>> { t.as_ref().map(scalar).transpose() };
-                let (lp, cam, ray) = (opt_val(&terms.lpips)?, opt_val(&terms.cam)?, opt_val(&terms.ray)?);
-                let mse = scalar(&terms.mse)?;
-                sums[0] += total;
-                sums[1] += cfg.weights.mse * mse + cfg.weights.lpips * lp.unwrap_or(0.0);
-                sums[2] += mse;
-                for (i, v) in [lp, cam, ray].into_iter().enumerate() {
-                    if let Some(v) = v {
-                        sums[3 + i] += v;
-                        has[i] = true;
-                    }
-                }
-                psnr += psnr_of(&terms.rendered.narrow(0, 0, terms.context_views)?, &clip.rgb)?;
-                if micro == 0 {
-                    first = Some((draw, clip, terms.rendered));
-                }
-            }
-            Ok(())
-        };
-        let outcome = micro_steps();
-        agree(world, outcome, &format!("step {step}; stopped. Last good checkpoint: {}", kept(&last_good)))?;
-        if size > 1 {
-            // the world's loss terms (summed in rank order), and which parameters got a gradient anywhere: a rank
-            // whose clips gave one none joins the sum with zeros, so every rank reduces the same tensors
-            let mut stats: Vec<f64> = sums.to_vec();
-            stats.extend(has.iter().map(|&h| h as u8 as f64));
-            stats.push(psnr);
-            stats.extend(trained.iter().map(|(n, _)| grads.contains_key(n) as u8 as f64));
-            world.all_reduce_stats(&mut stats)?;
-            sums.copy_from_slice(&stats[..6]);
-            has.iter_mut().zip(&stats[6..9]).for_each(|(h, &s)| *h = s > 0.0);
-            psnr = stats[9];
-            for ((name, var), &got) in trained.iter().zip(&stats[10..]) {
-                if got > 0.0 && !grads.contains_key(name) {
-                    grads.insert(name.clone(), var.as_tensor().zeros_like()?);
-                }
-            }
-            world.all_reduce_sum(&mut grads).with_context(|| format!("step {step}: summing the gradients over the world"))?;
-        }
-        if main && !warned_missing {
-            let missing = opt.missing_gradients(&grads);
-            if !missing.is_empty() {
-                eprintln!("note: {} trained tensors get no gradient from this objective (e.g. `{}`)", missing.len(), missing[0]);
-            }
-            warned_missing = true;
-        }
-        let factor = schedule.factor(step);
-        let stats = opt.step(&grads, factor, 1.0 / clips, cfg.clip_grad).map_err(|e| {
-            let scene = first.as_ref().map(|(d, _, _)| scenes[d.scene].name.as_str()).unwrap_or("?");
-            let kept = last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none yet".into());
-            anyhow::anyhow!("step {step} on scene `{scene}`: {e:#}; stopped. Last good checkpoint: {kept}")
-        })?;
-        let n = clips;
-        let (draw, clip, rendered) = first.expect("at least one micro-step");
-        let record = StepRecord {
-            step,
-            loss: sums[0] / n,
-            rgb: sums[1] / n,
-            mse: sums[2] / n,
-            lpips: has[0].then(|| sums[3] / n),
-            cam: has[1].then(|| sums[4] / n),
-            ray: has[2].then(|| sums[5] / n),
-            psnr: psnr / n,
-            lr: cfg.lr * factor,
-            interval: draw.frames.interval,
-            interval_source: serde_json::to_value(draw.source)?.as_str().unwrap_or("").to_string(),
-            threshold: draw.threshold,
-            views: draw.frames.context.len(),
-            targets: draw.frames.targets.len(),
-            scene: scenes[draw.scene].name.clone(),
-            grad_norm: stats.grad_norm,
-            seconds: t0.elapsed().as_secs_f64(),
-        };
-        let done = step + 1;
-        let save_due = done % cfg.save_every == 0 || done == cfg.steps;
-        // rank 0's writes; the others wait here (also around every checkpoint) and learn whether they failed
-        let mut writes = || -> Result<()> {
-            let Some(log) = log.as_mut() else { return Ok(()) };
-            log.append(&record)?;
-            report_progress(&bar, &record, cfg.steps);
-            records.push(record.clone());
-            if (cfg.val_every > 0 && done % cfg.val_every == 0) || done == cfg.steps {
-                let mut all = clip.rgb.clone();
-                if let Some(t) = &clip.targets {
-                    all = Tensor::cat(&[all, t.rgb.clone()], 0)?;
-                }
-                save_validation(&clip.rgb, &rendered, &all, &cfg.out.join("val").join(format!("step-{done}.png")))?;
-            }
-            if save_due {
-                let st = CheckpointState { step: done, seed: cfg.seed, run: fingerprint.clone() };
-                last_good = Some(state::save(&ckpt_root, &trainee.vars, &opt, &st, cfg.keep_checkpoints)?);
-                plot_curves(&records, &cfg.out.join("curves.png"))?;
-            }
-            Ok(())
-        };
-        let written = writes();
-        agree(world, written, &format!("step {step}: writing the log or checkpoint on rank 0"))?;
-        if !main {
-            if save_due {
-                last_good = Some(ckpt_root.join(format!("step-{done:07}"))); // rank 0 wrote it (state::save's name)
-            }
-            records.clear();
-            records.push(record);
-        }
-    }
-    if let Some(b) = &bar {
-        b.finish();
-    }
-    let model_dir = cfg.out.join("model");
-    let written = if main {
-        write_model(&model_dir, &trainee.vars, &trainee.config_json).and_then(|_| plot_curves(&records, &cfg.out.join("curves.png")))
-    } else {
-        Ok(())
-    };
-    agree(world, written, "writing the model on rank 0")?;
-    Ok(FinetuneSummary { steps_run: cfg.steps.saturating_sub(start), resumed_from: (start > 0).then_some(start), model_dir, last: records.last().cloned() })
+        })
 }
 
 fn as_objective_clip(c: &ClipTensors) -> Clip<'_> {

@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use candle_core::{DType, Tensor};
 
 use super::losses::{camera_loss, mse, ray_loss, LossWeights};
-use super::lpips::Lpips;
+use crate::lpips::Lpips;
 use super::render_op::{pack_gaussians, Intrinsics, SplatRenderer};
 use crate::model::camera::decode_pose_encoding_tensor;
 use crate::model::net::{Da3Model, NetOptions};

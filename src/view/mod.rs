@@ -5,6 +5,7 @@
 //! The page draws the splats with its own WebGL2 renderer (`assets/splats.js`).
 
 pub mod assets;
+pub mod cli;
 pub mod http;
 pub mod scene;
 

@@ -6,7 +6,7 @@ use candle_core::Device;
 use nodrift3r::data::synthetic::{generate, CameraPath, SyntheticSpec};
 use nodrift3r::train::finetune::{FinetuneConfig, Freeze, RendererChoice, ViewCount};
 use nodrift3r::train::losses::LossWeights;
-use nodrift3r::train::lpips::Net;
+use nodrift3r::lpips::Net;
 use nodrift3r::train::viewpoints::ViewpointSchedule;
 
 use super::fixture_dir;

@@ -8,7 +8,7 @@ use std::cmp::Ordering;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use crate::inputs::IMAGE_EXTENSIONS;
+use crate::preprocess::IMAGE_EXTENSIONS;
 
 pub mod cameras_json;
 pub mod colmap;

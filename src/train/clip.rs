@@ -14,12 +14,12 @@ use candle_core::{DType, Device, Tensor};
 use nalgebra::{Matrix3, Matrix3x4, Matrix4};
 use rand::Rng;
 
-use super::Scene;
+use super::render_op::Intrinsics;
+use crate::data::Scene;
 use crate::geometry::extri_intri_to_pose_encoding;
 use crate::geometry::rotation::{affine_inverse, top_3x4};
 use crate::model::lifting::{camera_tensors, rays_from_cameras};
 use crate::preprocess::{load_rgb8, preprocess, to_normalized_tensor, ResizeMethod};
-use crate::train::render_op::Intrinsics;
 
 /// Frame indices of one clip.
 #[derive(Clone, Debug, PartialEq, Eq)]

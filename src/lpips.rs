@@ -1,4 +1,5 @@
-//! LPIPS (VGG16 / AlexNet) in candle with a working backward.
+//! LPIPS (VGG16 / AlexNet) in candle with a working backward: both an image metric (`eval`) and a perceptual loss
+//! (`train`), so it stands below both.
 //!
 //! The official `lpips` v0.1 metric (Zhang et al. 2018, package `lpips==0.1.4`): images in [0,1] are mapped to
 //! [-1,1], shifted/scaled per channel (`ScalingLayer`), run through the torchvision backbone, and at five ReLU taps
@@ -31,8 +32,9 @@ use candle_core::{bail, CpuStorage, CustomOp1, DType, Device, Layout, Result, Sh
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
+use crate::model::blas::{one, zero};
 use crate::model::dispatch::{cpu_kernels, enter_cpu_kernel};
-use crate::model::ops::{contiguous_slice, host_vec, one, zero, Conv2d};
+use crate::model::ops::{contiguous_slice, host_vec, Conv2d};
 
 /// Environment variable naming the folder with `alex.safetensors` / `vgg.safetensors`.
 pub const WEIGHTS_ENV: &str = "NODRIFT3R_LPIPS_DIR";

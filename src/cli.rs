@@ -1,0 +1,40 @@
+//! What the commands' `cli` modules share: the `--threads` pool, the `--dtype` precision and `--views` lists.
+//!
+//! Each command's clap arguments and the function that runs them live in a `cli` child of the module whose code the
+//! command runs (`pipeline::cli` for `reconstruct`, `train::finetune::cli` for `finetune`, ...); `main.rs` only
+//! parses and dispatches.
+
+use anyhow::{Context, Result};
+
+use crate::device::ComputeDevice;
+use crate::model::blas::{self, Precision};
+
+pub fn set_threads(threads: Option<usize>) -> Result<()> {
+    if let Some(n) = threads {
+        anyhow::ensure!(n > 0, "--threads must be at least 1");
+        // candle's CPU kernels and gemm size their pools from RAYON_NUM_THREADS.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("cannot size the thread pool")?;
+    }
+    blas::init_threads(rayon::current_num_threads());
+    Ok(())
+}
+
+pub fn set_precision(dtype: &str, device: ComputeDevice) -> Result<()> {
+    let p: Precision = dtype.parse().context("--dtype")?;
+    // bf16 is the CPU's bf16 product path; CUDA runs the network in f32 (TF32 products with `bench --tf32`)
+    anyhow::ensure!(
+        p != Precision::Bf16 || device == ComputeDevice::Cpu,
+        "--dtype bf16 is the CPU's bf16 path (an MKL build on a CPU with AMX-BF16 or AVX512-BF16); on {device:?} the \
+         network runs in f32: leave --dtype at f32"
+    );
+    if p == Precision::Bf16 {
+        eprintln!("matrix products in bf16 (f32 accumulation); everything else in f32");
+    }
+    blas::set_precision(p)
+}
+
+/// A `--views` comma list of counts.
+pub fn parse_view_counts(list: &str) -> Result<Vec<usize>> {
+    list.split(',').map(|v| v.trim().parse::<usize>().with_context(|| format!("--views: `{v}` is not a number"))).collect()
+}

@@ -1,0 +1,117 @@
+//! `nodrift3r reconstruct`: its arguments and the function that runs them.
+
+use anyhow::{Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+
+use super::{Engine, ReconstructOptions};
+use crate::cli::{set_precision, set_threads};
+use crate::device::ComputeDevice;
+use crate::export::{self, ExportFormat};
+use crate::inputs::{self, video::Sampling, InputOptions};
+use crate::weights::DEFAULT_MODEL;
+
+#[derive(Args)]
+pub struct ReconstructArgs {
+    /// Image files, directories of images (read in file-name order), video files (mp4, mov, webm, avi, mkv:
+    /// sampled frames, decoded by the `ffmpeg` program), or one posed scene: a COLMAP folder or a nerfstudio
+    /// transforms.json (its images; its cameras with --use-known-cameras).
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Model folder (config.json + model.safetensors) or an HF repo id.
+    #[arg(long, default_value = DEFAULT_MODEL)]
+    model: String,
+    /// Output directory.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Size bound of the processed images in pixels.
+    #[arg(long, default_value_t = 504)]
+    process_res: usize,
+    /// upper_bound_resize | upper_bound_crop | lower_bound_resize | lower_bound_crop
+    #[arg(long, default_value = "upper_bound_resize")]
+    process_res_method: String,
+    /// first | middle | saddle_balanced | saddle_sim_range
+    #[arg(long, default_value = "saddle_balanced")]
+    ref_view_strategy: String,
+    /// Solve the cameras from the predicted ray maps instead of the camera decoder.
+    #[arg(long)]
+    use_ray_pose: bool,
+    /// Comma list of what to write (npz: results.npz, cameras: cameras.json, points: points.ply, gs_ply:
+    /// gaussians.ply, glb: scene.glb, spz: gaussians.spz, splat: gaussians.splat, colmap: OUT/colmap with images +
+    /// sparse/0 binary model, transforms: OUT/transforms with images + nerfstudio transforms.json + sparse_pc.ply).
+    #[arg(long, default_value = "npz,cameras,points")]
+    export: String,
+    /// With `--export colmap`, also write the model as text (cameras.txt, images.txt, points3D.txt).
+    #[arg(long)]
+    colmap_text: bool,
+    /// Known cameras (a cameras.json for the input images) that condition the model.
+    #[arg(long)]
+    cameras: Option<PathBuf>,
+    /// Condition the model on the cameras of the scene input (a COLMAP folder or transforms.json), as --cameras.
+    #[arg(long, conflicts_with = "cameras")]
+    use_known_cameras: bool,
+    /// Video input: frames per second of video time to take.
+    #[arg(long, conflicts_with = "max_frames")]
+    fps: Option<f64>,
+    /// Video input: take at most N frames, evenly spaced over the whole video (default: 32; all frames of a
+    /// shorter video).
+    #[arg(long)]
+    max_frames: Option<usize>,
+    /// CPU threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Precision of the network's matrix products: f32, or bf16 (bf16 operands, f32 accumulation; needs an MKL
+    /// build and a CPU with AMX-BF16 or AVX512-BF16).
+    #[arg(long, default_value = "f32")]
+    dtype: String,
+    /// cpu, or cuda[:N] when built with the `cuda` feature.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Seed of the RANSAC ray-pose solver and point subsampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+/// Runs `nodrift3r reconstruct`.
+pub fn run(args: ReconstructArgs) -> Result<()> {
+    set_threads(args.threads)?;
+    let device: ComputeDevice = args.device.parse()?;
+    set_precision(&args.dtype, device)?;
+    let formats = export::parse_formats(&args.export)?;
+    anyhow::ensure!(!args.colmap_text || formats.contains(&ExportFormat::Colmap), "--colmap-text needs `colmap` in --export");
+    let options = ReconstructOptions {
+        process_res: args.process_res,
+        method: args.process_res_method.parse()?,
+        strategy: args.ref_view_strategy.parse()?,
+        use_ray_pose: args.use_ray_pose,
+        infer_gs: formats.iter().any(|f| f.needs_gaussians()),
+        seed: args.seed,
+    };
+    anyhow::ensure!(args.process_res >= 14, "--process-res must be at least 14");
+    if args.output.exists() && !args.output.is_dir() {
+        anyhow::bail!("output {} exists and is not a directory", args.output.display());
+    }
+    let sampling = match (args.fps, args.max_frames) {
+        (Some(f), _) => Sampling::Fps(f),
+        (None, Some(n)) => Sampling::MaxFrames(n),
+        (None, None) => Sampling::default(),
+    };
+    let input_options = InputOptions { sampling, use_known_cameras: args.use_known_cameras };
+    let conditioning = match &args.cameras {
+        Some(p) => Some(export::cameras::read_cameras(p)?),
+        None => None,
+    };
+    let views = inputs::collect(&args.inputs, &input_options)?;
+    let engine = Engine::load(&args.model, device)?;
+    eprintln!("loaded model {} in {:.2}s", engine.origin, engine.load_time.as_secs_f64());
+    let known = conditioning.as_ref().or(views.cameras.as_ref());
+    let run = engine.reconstruct_views(&views.paths, &views.names, known, &options)?;
+    std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;
+    let export_opts = export::ExportOptions { seed: args.seed, colmap_text: args.colmap_text };
+    let written = run.export(&args.output, &formats, &export_opts)?;
+    eprintln!("{}", run.summary());
+    for w in written {
+        println!("{}", w.display());
+    }
+    Ok(())
+}

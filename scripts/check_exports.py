@@ -21,6 +21,11 @@ def main(out: Path) -> None:
     expect = {"depth": ((n, h, w), np.float32), "conf": ((n, h, w), np.float32), "image": ((n, h, w, 3), np.uint8)}
     if "extrinsics" in npz:
         expect.update(extrinsics=((n, 3, 4), np.float32), intrinsics=((n, 3, 3), np.float32))
+    if "gaussians_means" in npz:  # every Gaussian, unpruned
+        g = n * h * w
+        d_sh = npz["gaussians_harmonics"].shape[-1]
+        expect.update({f"gaussians_{k}": (s, np.float32) for k, s in
+                       [("means", (g, 3)), ("scales", (g, 3)), ("rotations", (g, 4)), ("harmonics", (g, 3, d_sh)), ("opacities", (g,))]})
     for key, (shape, dtype) in expect.items():
         assert npz[key].shape == shape and npz[key].dtype == dtype, (key, npz[key].shape, npz[key].dtype)
     assert np.isfinite(npz["depth"]).all() and (npz["depth"] > 0).all()

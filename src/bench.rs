@@ -166,7 +166,7 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
     use crate::train::objective::{Clip, Objective};
     use crate::train::render_op::{RasterBackend, SplatRenderer};
     let ModelConfig::Single(mut net) = preset(preset_name)? else { anyhow::bail!("{preset_name}: nested models cannot be trained as RGC models") };
-    let rgc = RgcConfig { sh_degree: 0, colour_residual: true, skip_channels: 0 };
+    let rgc = RgcConfig { sh_degree: 0, colour_residual: true, skip_channels: 0, kept_head: false };
     net.gs_head = Some(HeadConfig { kind: HeadKind::GsDpt, output_dim: crate::model::rgc::fresh_head_output_dim(&rgc), ..net.head.clone() });
     net.gs_adapter = None;
     net.rgc = Some(rgc);

@@ -93,6 +93,9 @@ pub struct RgcConfig {
     pub colour_residual: bool,
     /// leading raw channels the RGC ignores (2 for DA3-GIANT's head: its xy offsets)
     pub skip_channels: usize,
+    /// DA3-GIANT's own GSDPT, read with its GaussianAdapter's parameterisation (`rgc::kept_head_gaussians`);
+    /// false: a fresh head read as RGC channels (`rgc::rgc_gaussians`)
+    pub kept_head: bool,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -458,15 +461,22 @@ fn parse_net(cfg: &Value) -> Result<NetConfig> {
     Ok(net)
 }
 
-/// An RGC checkpoint's config.json adds `"rgc": {"sh_degree", "colour_residual", "skip_channels"}` and, when the
-/// base model has no Gaussian head, `"gs_head": {"dim_in", "output_dim", "features", "out_channels"}` (at the top
-/// level next to `model_name`, or inside `config`).
+/// An RGC checkpoint's config.json adds `"rgc": {"sh_degree", "colour_residual", "skip_channels", "kept_head"}` and,
+/// when the base model has no Gaussian head, `"gs_head": {"dim_in", "output_dim", "features", "out_channels"}` (at the
+/// top level next to `model_name`, or inside `config`).
 fn apply_rgc(json: &Value, net: &mut NetConfig) -> Result<()> {
     let Some(v) = json.get("rgc").filter(|v| !v.is_null()) else { return Ok(()) };
+    let colour_residual = v.get("colour_residual").and_then(Value::as_bool).unwrap_or(true);
+    let kept_head = match v.get("kept_head").filter(|b| !b.is_null()) {
+        Some(b) => b.as_bool().context("`rgc.kept_head` must be true or false")?,
+        // checkpoints written before the flag: DA3-GIANT's kept head is the one with an adapter and no colour residual
+        None => net.gs_adapter.is_some() && !colour_residual,
+    };
     let rgc = RgcConfig {
         sh_degree: get_usize(v, "sh_degree").context("in `rgc`")?.unwrap_or(0),
-        colour_residual: v.get("colour_residual").and_then(Value::as_bool).unwrap_or(true),
+        colour_residual,
         skip_channels: get_usize(v, "skip_channels").context("in `rgc`")?.unwrap_or(0),
+        kept_head,
     };
     if let Some(h) = json.get("gs_head").filter(|v| !v.is_null()) {
         net.gs_head = Some(parse_head(h, HeadKind::GsDpt).context("in `gs_head`")?);
@@ -482,6 +492,28 @@ fn apply_rgc(json: &Value, net: &mut NetConfig) -> Result<()> {
     if h.dim_in != net.backbone.feature_dim() {
         bail!("gs_head.dim_in {} does not match the backbone's feature size {}", h.dim_in, net.backbone.feature_dim());
     }
+    if rgc.kept_head {
+        check_kept_head(&rgc, net.gs_adapter.as_ref(), h.output_dim)?;
+    }
     net.rgc = Some(rgc);
+    Ok(())
+}
+
+/// A kept head is read with its adapter's channel layout: the RGC settings must be the adapter's, and the head must
+/// put out exactly the adapter's channels (+ the opacity logit).
+fn check_kept_head(rgc: &RgcConfig, adapter: Option<&GsAdapterConfig>, output_dim: usize) -> Result<()> {
+    let Some(a) = adapter else { bail!("`rgc.kept_head` needs the model's `gs_adapter`") };
+    let raw = 2 * a.pred_offset_xy as usize + 3 + 4 + 3 * (a.sh_degree + 1).pow(2) + a.pred_offset_depth as usize;
+    if a.sh_degree > 2 || rgc.sh_degree != a.sh_degree || rgc.skip_channels != 2 * a.pred_offset_xy as usize || output_dim != raw + 1 {
+        bail!(
+            "rgc (kept head: sh_degree {}, skip_channels {}) does not match gs_adapter (sh_degree {}, offsets xy {} depth {}) \
+             and gs_head.output_dim {output_dim}",
+            rgc.sh_degree,
+            rgc.skip_channels,
+            a.sh_degree,
+            a.pred_offset_xy,
+            a.pred_offset_depth
+        );
+    }
     Ok(())
 }

@@ -371,13 +371,16 @@ struct RgcInitArgs {
 
 fn rgc_init(args: RgcInitArgs) -> Result<()> {
     let init = nodrift3r::model::rgc_init::init_checkpoint(&args.model, &args.output, args.sh_degree, args.seed)?;
+    let head = if init.rgc.kept_head {
+        "kept DA3-GIANT's Gaussian head and its adapter's parameterisation".to_string()
+    } else {
+        format!("{} Gaussian-head tensors copied from the depth head, {} initialised", init.copied.len(), init.initialised.len())
+    };
     println!(
-        "wrote the RGC model {} (SH degree {}, colour residual {}): {} Gaussian-head tensors copied from the depth head, {} initialised",
+        "wrote the RGC model {} (SH degree {}, colour residual {}): {head}",
         args.output.display(),
         init.rgc.sh_degree,
-        init.rgc.colour_residual,
-        init.copied.len(),
-        init.initialised.len()
+        init.rgc.colour_residual
     );
     Ok(())
 }
@@ -642,6 +645,11 @@ fn reconstruct(args: ReconstructArgs) -> Result<()> {
     let views = nodrift3r::inputs::collect(&args.inputs, &input_options)?;
     let engine = Engine::load(&args.model, device)?;
     eprintln!("loaded model {} in {:.2}s", engine.origin, engine.load_time.as_secs_f64());
+    // an RGC model's Gaussians are its product: results.npz carries them whenever it is written
+    let options = ReconstructOptions {
+        infer_gs: options.infer_gs || (formats.contains(&ExportFormat::Npz) && engine.model.main_net().config().rgc.is_some()),
+        ..options
+    };
     let known = conditioning.as_ref().or(views.cameras.as_ref());
     let run = engine.reconstruct_views(&views.paths, &views.names, known, &options)?;
     std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;

@@ -198,6 +198,45 @@ fn a_run_killed_mid_step_and_mid_checkpoint_resumes_into_the_same_loss_sequence(
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Two fresh processes with the same options give the same run, bit for bit: every step's loss and gradient norm,
+/// and the final weights. On the wgpu rasterizer (lavapipe here, many threads) with clipping active, so a
+/// gradient summed in a varying order (float atomics, a HashMap walk) shows within a few steps and is amplified.
+#[test]
+fn two_fresh_runs_with_one_seed_are_bit_identical() {
+    let dir = temp("repro");
+    let data = scene(&dir, 16);
+    let steps = 8;
+    let opts = [("--renderer", "gpu"), ("--views", "3"), ("--res", "112"), ("--clip-grad", "0.5"), ("--seed", "1")];
+    let runs: Vec<PathBuf> = ["a", "b"]
+        .iter()
+        .map(|name| {
+            let out = dir.join(name);
+            let o = finetune_cmd(&out, &data, steps, false, &opts).output().unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            assert!(String::from_utf8_lossy(&o.stderr).contains("rasterizing on"), "the run names its rasterizer");
+            out
+        })
+        .collect();
+    let (a, b) = (read_log(&runs[0]), read_log(&runs[1]));
+    assert_eq!((a.len(), b.len()), (steps, steps));
+    assert!(a.iter().filter(|r| r.grad_norm > 0.5).count() >= steps / 2, "clipping is active: {:?}", a.iter().map(|r| r.grad_norm).collect::<Vec<_>>());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(
+            (x.loss.to_bits(), x.grad_norm.to_bits(), x.mse.to_bits()),
+            (y.loss.to_bits(), y.grad_norm.to_bits(), y.mse.to_bits()),
+            "step {}: loss {} vs {}, grad norm {} vs {}",
+            x.step,
+            x.loss,
+            y.loss,
+            x.grad_norm,
+            y.grad_norm
+        );
+    }
+    let weights = |out: &Path| std::fs::read(out.join("model/model.safetensors")).unwrap();
+    assert!(weights(&runs[0]) == weights(&runs[1]), "the two runs end with the same weights");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn freezing_the_backbone_trains_only_the_heads() {
     let dir = temp("freeze");

@@ -135,18 +135,26 @@ fn image_conversions() {
     assert!(e.to_string().contains("3 channels"), "{e}");
 }
 
+fn c_only_psnr() -> image_metrics::ImageMetrics {
+    image_metrics::ImageMetrics { psnr: 12.0, ssim: None, lpips_vgg: None, lpips_alex: None }
+}
+
 #[test]
 fn evaluator_and_means() {
     let cases = oracle_images();
     let (gt, pred) = case_images("noisy_64x64", &cases["noisy_64x64"]);
     let m = ImageEvaluator::without_lpips().evaluate(&gt, &pred).unwrap();
     assert!(m.lpips_vgg.is_none() && m.lpips_alex.is_none());
-    assert!((m.ssim - f(&cases["noisy_64x64"]["ssim"])).abs() < 1e-10);
-    let a = image_metrics::ImageMetrics { psnr: 20.0, ssim: 0.5, lpips_vgg: Some(0.2), lpips_alex: None };
-    let b = image_metrics::ImageMetrics { psnr: 30.0, ssim: 0.7, lpips_vgg: Some(0.4), lpips_alex: Some(0.1) };
-    let mean = image_metrics::mean_metrics(&[a, b]).unwrap();
-    assert_eq!((mean.psnr, mean.lpips_alex), (25.0, None));
-    assert!((mean.ssim - 0.6).abs() < 1e-15 && (mean.lpips_vgg.unwrap() - 0.3).abs() < 1e-15);
+    assert!((m.ssim.unwrap() - f(&cases["noisy_64x64"]["ssim"])).abs() < 1e-10);
+    let a = image_metrics::ImageMetrics { psnr: 20.0, ssim: Some(0.5), lpips_vgg: Some(0.2), lpips_alex: None };
+    let b = image_metrics::ImageMetrics { psnr: 30.0, ssim: Some(0.7), lpips_vgg: Some(0.4), lpips_alex: Some(0.1) };
+    let c = image_metrics::ImageMetrics { psnr: 40.0, ssim: None, lpips_vgg: None, lpips_alex: None };
+    let mean = image_metrics::mean_metrics(&[a, b, c]).unwrap();
+    // each mean is over the images that have the metric, and says how many those are
+    assert_eq!((mean.psnr, mean.lpips_alex), (30.0, Some(0.1)));
+    assert!((mean.ssim.unwrap() - 0.6).abs() < 1e-15 && (mean.lpips_vgg.unwrap() - 0.3).abs() < 1e-15);
+    assert_eq!(mean.counts, image_metrics::MetricCounts { psnr: 3, ssim: 2, lpips_vgg: 2, lpips_alex: 1 });
+    assert_eq!(image_metrics::mean_metrics(&[c_only_psnr()]).unwrap().ssim, None);
     assert!(image_metrics::mean_metrics(&[]).is_none());
 }
 
@@ -404,9 +412,45 @@ fn cli_image_metrics() {
         assert!((f(&r["ssim"]) - f(&c["ssim"])).abs() < 1e-10);
         assert_eq!((&r["lpips_vgg"], &r["lpips_alex"]), (&Value::Null, &Value::Null));
     }
-    // ... and with LPIPS they are an error naming the files
-    let err = fails(&nodrift3r(&["metrics", "--pred", s(&fixture("small/pred")), "--gt", s(&fixture("small/gt"))]));
-    assert!(err.contains("pred/min_11x11.png vs") && err.contains("LPIPS (vgg) needs images of at least 16x16"), "{err}");
+    // ... and with LPIPS, an image too small for a metric gets null for it, with a warning naming image and
+    // metric; every other image and metric is still measured, and each mean says how many images it covers
+    let small = temp_dir("too-small");
+    copy_dir(&fixture("small/pred"), &small.join("pred"));
+    copy_dir(&fixture("small/gt"), &small.join("gt"));
+    copy_dir(&fixture("images/pred"), &small.join("pred"));
+    copy_dir(&fixture("images/gt"), &small.join("gt"));
+    let tiny = |v: u8| image::RgbImage::from_fn(9, 14, |x, y| image::Rgb([v, (x * 20) as u8, (y * 15) as u8]));
+    tiny(10).save(small.join("pred/tiny_9x14.png")).unwrap();
+    tiny(30).save(small.join("gt/tiny_9x14.png")).unwrap();
+    let json = small.join("m.json");
+    let out = nodrift3r(&["metrics", "--pred", s(&small.join("pred")), "--gt", s(&small.join("gt")), "-o", s(&json)]);
+    let stdout = ok(&out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    for (image, metric, side) in [("min_11x11", "lpips_vgg", 16), ("min_11x11", "lpips_alex", 31), ("thin_11x19", "lpips_alex", 31), ("tiny_9x14", "ssim", 11), ("tiny_9x14", "lpips_vgg", 16), ("tiny_9x14", "lpips_alex", 31)] {
+        let warning = format!("pred/{image}.png is ");
+        assert!(
+            stderr.lines().any(|l| l.starts_with("warning:") && l.contains(&warning) && l.contains(&format!("too small for {metric} (it needs at least {side}x{side}"))),
+            "no warning for {image} / {metric}: {stderr}"
+        );
+    }
+    assert!(stdout.contains("SSIM over 7 of 8") && stdout.contains("LPIPS-VGG over 5 of 8"), "{stdout}");
+    let v = read_json(&json);
+    let rows: HashMap<&str, &Value> = v["images"].as_array().unwrap().iter().map(|r| (r["name"].as_str().unwrap(), r)).collect();
+    assert_eq!(rows.len(), 8);
+    assert_eq!((&rows["tiny_9x14"]["ssim"], &rows["tiny_9x14"]["lpips_vgg"], &rows["tiny_9x14"]["lpips_alex"]), (&Value::Null, &Value::Null, &Value::Null));
+    let expected_tiny_psnr = 10.0 * (255.0f64 * 255.0 / (20.0 * 20.0 / 3.0)).log10();
+    assert!((f(&rows["tiny_9x14"]["psnr"]) - expected_tiny_psnr).abs() < 1e-9, "{}", rows["tiny_9x14"]["psnr"]);
+    assert!((f(&rows["min_11x11"]["ssim"]) - f(&cases["min_11x11"]["ssim"])).abs() < 1e-10);
+    assert_eq!((&rows["min_11x11"]["lpips_vgg"], &rows["min_11x11"]["lpips_alex"]), (&Value::Null, &Value::Null));
+    let mut vgg_sum = 0.0;
+    for name in ["blur_81x57", "noisy_64x64", "odd_75x113", "rect_96x128", "tall_120x33"] {
+        assert!((f(&rows[name]["lpips_vgg"]) - f(&cases[name]["lpips_vgg"])).abs() < 1e-5, "{name}");
+        assert!((f(&rows[name]["ssim"]) - f(&cases[name]["ssim"])).abs() < 1e-10, "{name}");
+        vgg_sum += f(&rows[name]["lpips_vgg"]);
+    }
+    assert!((f(&v["mean"]["lpips_vgg"]) - vgg_sum / 5.0).abs() < 1e-12);
+    assert_eq!(v["mean"]["count"], 8);
+    assert_eq!(v["mean"]["counts"], serde_json::json!({"psnr": 8, "ssim": 7, "lpips_vgg": 5, "lpips_alex": 5}));
 }
 
 fn copy_dir(from: &Path, to: &Path) {

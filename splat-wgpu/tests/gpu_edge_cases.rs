@@ -1,7 +1,7 @@
-//! GPU paths that random scenes do not reach: empty scenes, band splitting, chunked uploads, the CAS atomics,
-//! bad input and adapter selection.
+//! GPU paths that random scenes do not reach: empty scenes, band splitting, chunked uploads (bit-deterministic
+//! across bands), bad input and adapter selection.
 mod common;
-use common::{camera, out_grads, scene, Rng};
+use common::{assert_same_bits, camera, out_grads, scene, Rng};
 use splat_wgpu::{cpu, AdapterChoice, Gaussians, RenderOptions, Renderer, RendererConfig};
 
 fn max_diff(a: &[[f32; 3]], b: &[[f32; 3]]) -> f32 {
@@ -57,6 +57,11 @@ fn band_splitting_chunking_and_cas_atomics_give_the_same_result() {
     let eg = ga.iter().zip(&gb).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max) / scale;
     eprintln!("gradient difference (relative to max) {eg:.2e}");
     assert!(scale > 0.0 && eg <= 1e-5);
+    // Several bands add into the same Gaussians in a fixed band order: repeating either run repeats its bits.
+    let (_, gr_b2) = small.render_backward(&g, &cam, &o_split, &go).unwrap();
+    assert_same_bits(&gr_b, &gr_b2, "split run repeated");
+    let (_, gr_a2) = plain.render_backward(&g, &cam, &o, &go).unwrap();
+    assert_same_bits(&gr_a, &gr_a2, "plain run repeated");
     // A pass cap below one tile row's intersections is an error, not a hang or a panic.
     let err = small.render(&g, &cam, &RenderOptions { max_intersections_per_pass: Some(1), ..o }).unwrap_err();
     assert!(err.to_string().contains("intersections"), "{err}");

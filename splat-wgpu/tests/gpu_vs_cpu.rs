@@ -1,6 +1,6 @@
 //! The WGSL pipeline against the CPU reference (f32), forward and backward, on random scenes.
 mod common;
-use common::{camera, out_grads, scene, Rng};
+use common::{assert_same_bits, camera, out_grads, scene, Rng};
 use splat_wgpu::{cpu, Camera, Gaussians, Gradients, RenderOptions, RenderOutput, Renderer};
 use std::sync::OnceLock;
 
@@ -177,7 +177,7 @@ fn tile_culling_is_conservative() {
 }
 
 /// A render of the same sizes as the previous one allocates no storage buffer, and the reused buffers give what
-/// fresh ones gave, forward and backward (to float-atomic summation order).
+/// fresh ones gave, forward and backward, bit for bit (the backward has no float atomics).
 #[test]
 fn repeated_renders_reuse_their_buffers() {
     let r = Renderer::new().expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)");
@@ -186,13 +186,6 @@ fn repeated_renders_reuse_their_buffers() {
     let g = scene(&mut rng, 300, 1, 0.9, false);
     let go = out_grads::<f32>(&mut rng, 61 * 47);
     let o = RenderOptions::default();
-    let close = |a: &Gradients, b: &Gradients, what: &str| {
-        let flat = |g: &Gradients| -> Vec<f32> { g.means.iter().flatten().chain(g.sh.iter().flatten()).chain(g.opacities.iter()).copied().collect() };
-        let (a, b) = (flat(a), flat(b));
-        let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let worst = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-        assert!(worst <= 1e-4 * scale, "{what}: gradients differ by {worst} (scale {scale})");
-    };
     let (out1, grads1) = r.render_backward(&g, &cam, &o, &go).unwrap();
     let after_first = r.buffer_allocations();
     assert!(after_first > 0);
@@ -200,11 +193,34 @@ fn repeated_renders_reuse_their_buffers() {
     assert_eq!(r.buffer_allocations(), after_first, "the second render of the same scene allocated storage buffers");
     assert_eq!(out1.rgb, out2.rgb);
     assert_eq!(out1.alpha, out2.alpha);
-    close(&grads1, &grads2, "second render");
+    assert_same_bits(&grads1, &grads2, "second render");
     // a forward-only render in between, then the backward again: still the fresh result
     r.render(&g, &cam, &o).unwrap();
     let (_, grads3) = r.render_backward(&g, &cam, &o, &go).unwrap();
-    close(&grads1, &grads3, "after a forward-only render");
+    assert_same_bits(&grads1, &grads3, "after a forward-only render");
+}
+
+/// The backward is bit-deterministic: a dense scene (long tile lists, many tiles and batches adding into the
+/// same Gaussians, where float atomics used to reorder the sums from run to run) gives the same bits every
+/// time, from the one-call path and from one kept forward backpropagated several times.
+#[test]
+fn backward_is_bit_deterministic() {
+    let r = renderer();
+    let (g, cam) = scene_for(31, 3000, 1, 64, 48, 1.0);
+    let mut rng = Rng::new(131);
+    let go = out_grads::<f32>(&mut rng, (cam.width * cam.height) as usize);
+    let o = RenderOptions { background: [0.9, 0.1, 0.5], ..Default::default() };
+    let (_, first) = r.render_backward(&g, &cam, &o, &go).unwrap();
+    assert!(first.means.iter().flatten().any(|&v| v != 0.0), "the backward gave no gradient");
+    for run in 1..6 {
+        let (_, again) = r.render_backward(&g, &cam, &o, &go).unwrap();
+        assert_same_bits(&first, &again, &format!("render_backward run {run}"));
+    }
+    let (_, kept) = r.render_keep(&g, &cam, &o).unwrap();
+    for run in 0..3 {
+        let again = r.backward(&kept, &go).unwrap();
+        assert_same_bits(&first, &again, &format!("kept backward run {run}"));
+    }
 }
 
 /// A kept forward's backward (the forward is not run again) equals the one-call forward+backward.
@@ -222,6 +238,8 @@ fn kept_forward_backward_equals_the_one_call_backward() {
     r.render(&scene(&mut rng, 250, 2, 0.95, false), &cam, &o).unwrap();
     let grads_b = r.backward(&kept, &go).unwrap();
     assert_eq!(out_a.rgb, out_b.rgb);
+    // the same bands and the same fixed summation order: the same bits
+    assert_same_bits(&grads_b, &grads_a, "kept vs one-call backward");
     let (cpu_out, cpu) = cpu::render_backward(&g, &cam, &o, &go).unwrap();
     assert!(max_abs_diff(&out_b, &cpu_out).0 < 1e-5);
     for (name, a, b) in [("kept", &grads_b, &grads_a), ("cpu", &cpu, &grads_b)] {

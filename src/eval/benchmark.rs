@@ -338,7 +338,9 @@ pub fn model_labels(models: &[String]) -> Vec<String> {
 
 fn summary_line(r: &SceneResult) -> String {
     let img = mean_metrics(&r.images.iter().map(|(_, m)| m.clone()).collect::<Vec<_>>());
-    let img = img.map(|m| format!("PSNR {:.2} SSIM {:.3}", m.psnr, m.ssim)).unwrap_or_else(|| "no renders".into());
+    let img = img
+        .map(|m| format!("PSNR {:.2} SSIM {}", m.psnr, m.ssim.map_or("-".into(), |v| format!("{v:.3}"))))
+        .unwrap_or_else(|| "no renders".into());
     format!("{img}, first-view AUC@10 {:.3}, all-pairs AUC@30 {:.3}", r.pose.first_view.auc[1], auc30(&r.pose))
 }
 
@@ -374,7 +376,7 @@ pub fn summarise(rows: &[SceneResult]) -> Summary {
     let thresholds: Vec<u32> = rows.first().map(|r| r.pose.all_pairs_auc.iter().map(|x| x.0).collect()).unwrap_or_default();
     Summary {
         psnr: mean_opt(&|r| img(r).map(|m| m.psnr)),
-        ssim: mean_opt(&|r| img(r).map(|m| m.ssim)),
+        ssim: mean_opt(&|r| img(r).and_then(|m| m.ssim)),
         lpips: mean_opt(&|r| img(r).and_then(|m| m.lpips_vgg)),
         // YoNoSplat's dataset figure: the trapezoid AUC over the scenes' mean errors (one scene: over its views)
         first_view_auc: {

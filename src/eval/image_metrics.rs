@@ -335,11 +335,12 @@ impl LpipsMetric {
     }
 }
 
-/// The metrics of one image pair. LPIPS values are `None` when that network was not run.
+/// The metrics of one image pair. A value is `None` when that metric was not run (LPIPS without weights) or the
+/// image is too small for it ([`ImageEvaluator::too_small_for`]).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ImageMetrics {
     pub psnr: f64,
-    pub ssim: f64,
+    pub ssim: Option<f64>,
     pub lpips_vgg: Option<f64>,
     pub lpips_alex: Option<f64>,
 }
@@ -350,6 +351,9 @@ pub struct ImageEvaluator {
     pub vgg: Option<LpipsMetric>,
     pub alex: Option<LpipsMetric>,
 }
+
+/// The smallest side SSIM takes with the evaluation window.
+pub const SSIM_MIN_SIDE: usize = 11;
 
 impl ImageEvaluator {
     /// PSNR and SSIM only.
@@ -365,28 +369,73 @@ impl ImageEvaluator {
         })
     }
 
+    /// The metrics this evaluator would run that a `width`×`height` image is too small for, with the smallest
+    /// side each needs: their values are `None` (one small image must not stop a folder's evaluation).
+    pub fn too_small_for(&self, width: usize, height: usize) -> Vec<(&'static str, usize)> {
+        let side = width.min(height);
+        let mut out = Vec::new();
+        if side < SSIM_MIN_SIDE {
+            out.push(("ssim", SSIM_MIN_SIDE));
+        }
+        for (m, key) in [(&self.vgg, "lpips_vgg"), (&self.alex, "lpips_alex")] {
+            if let Some(m) = m.as_ref().filter(|m| side < lpips_min_side(m.net())) {
+                out.push((key, lpips_min_side(m.net())));
+            }
+        }
+        out
+    }
+
     pub fn evaluate(&self, gt: &RgbImageF64, pred: &RgbImageF64) -> Result<ImageMetrics> {
         same_size(gt, pred)?;
-        let lp = |m: &Option<LpipsMetric>| m.as_ref().map(|m| m.distance(gt, pred)).transpose();
-        Ok(ImageMetrics { psnr: psnr(gt, pred)?, ssim: ssim(gt, pred)?, lpips_vgg: lp(&self.vgg)?, lpips_alex: lp(&self.alex)? })
+        let skipped = self.too_small_for(gt.width, gt.height);
+        let fits = |key: &str| !skipped.iter().any(|(k, _)| *k == key);
+        let lp = |m: &Option<LpipsMetric>, key: &str| m.as_ref().filter(|_| fits(key)).map(|m| m.distance(gt, pred)).transpose();
+        Ok(ImageMetrics {
+            psnr: psnr(gt, pred)?,
+            ssim: fits("ssim").then(|| ssim(gt, pred)).transpose()?,
+            lpips_vgg: lp(&self.vgg, "lpips_vgg")?,
+            lpips_alex: lp(&self.alex, "lpips_alex")?,
+        })
     }
 }
 
-/// The per-key mean of several pairs' metrics (an LPIPS mean is `None` unless every pair has that value).
+/// How many images each mean of [`MeanMetrics`] covers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct MetricCounts {
+    pub psnr: usize,
+    pub ssim: usize,
+    pub lpips_vgg: usize,
+    pub lpips_alex: usize,
+}
+
+/// Per-metric means over the images that have the metric (`None` where none has it), and how many those are.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MeanMetrics {
+    pub psnr: f64,
+    pub ssim: Option<f64>,
+    pub lpips_vgg: Option<f64>,
+    pub lpips_alex: Option<f64>,
+    pub counts: MetricCounts,
+}
+
+/// The per-metric mean of several pairs' metrics, each over the pairs that have that value.
 /// PSNR is averaged per image (the pixelSplat-family convention), so one identical pair makes it +inf.
-pub fn mean_metrics(all: &[ImageMetrics]) -> Option<ImageMetrics> {
+pub fn mean_metrics(all: &[ImageMetrics]) -> Option<MeanMetrics> {
     if all.is_empty() {
         return None;
     }
-    let n = all.len() as f64;
-    let mean = |f: &dyn Fn(&ImageMetrics) -> f64| all.iter().map(f).sum::<f64>() / n;
-    let mean_opt = |f: &dyn Fn(&ImageMetrics) -> Option<f64>| {
-        all.iter().map(f).collect::<Option<Vec<f64>>>().map(|v| v.iter().sum::<f64>() / n)
+    let mean_of = |f: &dyn Fn(&ImageMetrics) -> Option<f64>| {
+        let v: Vec<f64> = all.iter().filter_map(f).collect();
+        ((!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64), v.len())
     };
-    Some(ImageMetrics {
-        psnr: mean(&|m| m.psnr),
-        ssim: mean(&|m| m.ssim),
-        lpips_vgg: mean_opt(&|m| m.lpips_vgg),
-        lpips_alex: mean_opt(&|m| m.lpips_alex),
+    let (ssim, n_ssim) = mean_of(&|m| m.ssim);
+    let (lpips_vgg, n_vgg) = mean_of(&|m| m.lpips_vgg);
+    let (lpips_alex, n_alex) = mean_of(&|m| m.lpips_alex);
+    Some(MeanMetrics {
+        psnr: all.iter().map(|m| m.psnr).sum::<f64>() / all.len() as f64,
+        ssim,
+        lpips_vgg,
+        lpips_alex,
+        counts: MetricCounts { psnr: all.len(), ssim: n_ssim, lpips_vgg: n_vgg, lpips_alex: n_alex },
     })
 }

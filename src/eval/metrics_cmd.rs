@@ -104,7 +104,8 @@ pub fn match_images(pred_dir: &Path, gt_dir: &Path) -> Result<Vec<ImagePair>> {
     Ok(pred.into_iter().map(|(name, p)| ImagePair { gt: gt[&name].clone(), name, pred: p }).collect())
 }
 
-/// Measures every pair; errors name the two files.
+/// Measures every pair; errors name the two files. A metric an image is too small for is `None`, with a warning on
+/// stderr that names the image and the metric.
 pub fn evaluate_pairs(pairs: &[ImagePair], evaluator: &ImageEvaluator) -> Result<Vec<(String, ImageMetrics)>> {
     pairs
         .iter()
@@ -119,6 +120,14 @@ pub fn evaluate_pairs(pairs: &[ImagePair], evaluator: &ImageEvaluator) -> Result
                     pred.width,
                     pred.height,
                     p.gt.display(),
+                    gt.width,
+                    gt.height
+                );
+            }
+            for (metric, side) in evaluator.too_small_for(gt.width, gt.height) {
+                eprintln!(
+                    "warning: {} is {}x{}, too small for {metric} (it needs at least {side}x{side} pixels): its {metric} is null",
+                    p.pred.display(),
                     gt.width,
                     gt.height
                 );
@@ -179,17 +188,19 @@ fn opt(v: Option<f64>) -> Value {
 }
 
 impl MetricsReport {
-    /// `{"images": [{"name", "psnr", "ssim", "lpips_vgg", "lpips_alex"}], "mean": {...}}` and/or the pose keys of
-    /// [`PoseMetrics::to_json`] at the top level. Non-finite values (the PSNR of identical images) are null.
+    /// `{"images": [{"name", "psnr", "ssim", "lpips_vgg", "lpips_alex"}], "mean": {..., "count", "counts"}}` and/or
+    /// the pose keys of [`PoseMetrics::to_json`] at the top level. Non-finite values (the PSNR of identical images)
+    /// and metrics an image is too small for are null; `mean.counts` says how many images each mean covers and
+    /// `mean.count` how many images there are.
     pub fn to_json(&self) -> Value {
         let mut out = Map::new();
         if !self.images.is_empty() {
-            let row = |m: &ImageMetrics| {
+            let row = |psnr: f64, ssim: Option<f64>, vgg: Option<f64>, alex: Option<f64>| {
                 let mut o = Map::new();
-                o.insert("psnr".into(), num(m.psnr));
-                o.insert("ssim".into(), num(m.ssim));
-                o.insert("lpips_vgg".into(), opt(m.lpips_vgg));
-                o.insert("lpips_alex".into(), opt(m.lpips_alex));
+                o.insert("psnr".into(), num(psnr));
+                o.insert("ssim".into(), opt(ssim));
+                o.insert("lpips_vgg".into(), opt(vgg));
+                o.insert("lpips_alex".into(), opt(alex));
                 o
             };
             let images: Vec<Value> = self
@@ -198,20 +209,27 @@ impl MetricsReport {
                 .map(|(name, m)| {
                     let mut o = Map::new();
                     o.insert("name".into(), json!(name));
-                    o.extend(row(m));
+                    o.extend(row(m.psnr, m.ssim, m.lpips_vgg, m.lpips_alex));
                     Value::Object(o)
                 })
                 .collect();
             out.insert("images".into(), Value::Array(images));
             let metrics: Vec<ImageMetrics> = self.images.iter().map(|(_, m)| m.clone()).collect();
-            let mut mean = row(&mean_metrics(&metrics).expect("non-empty"));
+            let m = mean_metrics(&metrics).expect("non-empty");
+            let mut mean = row(m.psnr, m.ssim, m.lpips_vgg, m.lpips_alex);
             mean.insert("count".into(), json!(metrics.len()));
+            mean.insert("counts".into(), json!(m.counts));
             out.insert("mean".into(), Value::Object(mean));
         }
         if let Some(p) = &self.poses {
             out.extend(p.to_json());
         }
         Value::Object(out)
+    }
+
+    /// Whether any image has the metric (so it was run).
+    fn has(&self, metric: impl Fn(&ImageMetrics) -> Option<f64>) -> bool {
+        self.images.iter().any(|(_, m)| metric(m).is_some())
     }
 
     /// The human-readable tables.
@@ -221,22 +239,24 @@ impl MetricsReport {
         if !self.images.is_empty() {
             let w = self.images.iter().map(|(n, _)| n.len()).max().unwrap_or(4).max(4);
             let _ = writeln!(s, "{:<w$}  {:>8}  {:>7}  {:>9}  {:>10}", "image", "PSNR", "SSIM", "LPIPS-VGG", "LPIPS-Alex");
-            let mut line = |name: &str, m: &ImageMetrics| {
-                let _ = writeln!(
-                    s,
-                    "{:<w$}  {:>8}  {:>7}  {:>9}  {:>10}",
-                    name,
-                    f(Some(m.psnr), 3),
-                    f(Some(m.ssim), 4),
-                    f(m.lpips_vgg, 4),
-                    f(m.lpips_alex, 4)
-                );
+            let mut line = |name: &str, psnr: f64, ssim: Option<f64>, vgg: Option<f64>, alex: Option<f64>| {
+                let _ = writeln!(s, "{:<w$}  {:>8}  {:>7}  {:>9}  {:>10}", name, f(Some(psnr), 3), f(ssim, 4), f(vgg, 4), f(alex, 4));
             };
             for (n, m) in &self.images {
-                line(n, m);
+                line(n, m.psnr, m.ssim, m.lpips_vgg, m.lpips_alex);
             }
             let metrics: Vec<ImageMetrics> = self.images.iter().map(|(_, m)| m.clone()).collect();
-            line(&format!("mean ({})", metrics.len()), &mean_metrics(&metrics).expect("non-empty"));
+            let m = mean_metrics(&metrics).expect("non-empty");
+            line(&format!("mean ({})", metrics.len()), m.psnr, m.ssim, m.lpips_vgg, m.lpips_alex);
+            let c = m.counts;
+            let partial: Vec<String> = [("SSIM", c.ssim, self.has(|m| m.ssim)), ("LPIPS-VGG", c.lpips_vgg, self.has(|m| m.lpips_vgg)), ("LPIPS-Alex", c.lpips_alex, self.has(|m| m.lpips_alex))]
+                .iter()
+                .filter(|(_, n, run)| *run && *n < metrics.len())
+                .map(|(name, n, _)| format!("{name} over {n} of {}", metrics.len()))
+                .collect();
+            if !partial.is_empty() {
+                let _ = writeln!(s, "  (means: {}; the other images are too small for it)", partial.join(", "));
+            }
         }
         if let Some(p) = &self.poses {
             if !s.is_empty() {

@@ -1,11 +1,13 @@
-//! `results.npz`: float32 depth/conf/extrinsics/intrinsics/ray/ray_conf and uint8 image, as numpy reads them.
+//! `results.npz`: float32 depth/conf/extrinsics/intrinsics/ray/ray_conf/sky and uint8 image, as numpy reads them,
+//! and, when Gaussians were predicted, every one of them as float32 `gaussians_{means,scales,rotations,harmonics,
+//! opacities}`.
 
-use anyhow::{Context, Result};
+use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use std::path::Path;
 
 use super::write_atomically;
-use crate::prediction::Prediction;
+use crate::prediction::{Gaussians, Prediction};
 
 fn f32_tensor(rows: Vec<f32>, shape: &[usize]) -> Result<Tensor> {
     Ok(Tensor::from_vec(rows, shape, &Device::Cpu)?)
@@ -14,6 +16,21 @@ fn f32_tensor(rows: Vec<f32>, shape: &[usize]) -> Result<Tensor> {
 /// nalgebra stores column-major; numpy wants row-major.
 fn row_major(col_major: &[f64], rows: usize, cols: usize) -> Vec<f32> {
     (0..rows).flat_map(|r| (0..cols).map(move |c| col_major[c * rows + r] as f32)).collect()
+}
+
+/// Every Gaussian, unpruned (gaussians.ply trims the borders and the deepest 10 %), without the batch axis of 1:
+/// means [N, 3], scales [N, 3], rotations [N, 4], harmonics [N, 3, d_sh] (colour-major), opacities [N].
+fn push_gaussians(arrays: &mut Vec<(&str, Tensor)>, g: &Gaussians) -> Result<()> {
+    ensure!(g.means.dim(0)? == 1, "results.npz takes one batch of Gaussians, got {:?}", g.means.dims());
+    let n = g.means.dim(1)?;
+    let d_sh = g.harmonics.dim(3)?;
+    let host = |t: Tensor| -> Result<Tensor> { Ok(t.to_dtype(DType::F32)?.to_device(&Device::Cpu)?) };
+    arrays.push(("gaussians_means", host(g.means.reshape((n, 3))?)?));
+    arrays.push(("gaussians_scales", host(g.scales.reshape((n, 3))?)?));
+    arrays.push(("gaussians_rotations", host(g.rotations.reshape((n, 4))?)?));
+    arrays.push(("gaussians_harmonics", host(g.harmonics.reshape((n, 3, d_sh))?)?));
+    arrays.push(("gaussians_opacities", host(g.opacities.reshape(n)?)?));
+    Ok(())
 }
 
 pub fn write_npz(pred: &Prediction, dest: &Path) -> Result<()> {
@@ -39,6 +56,9 @@ pub fn write_npz(pred: &Prediction, dest: &Path) -> Result<()> {
     }
     if let Some(sky) = &pred.sky {
         arrays.push(("sky", sky.to_dtype(DType::F32)?));
+    }
+    if let Some(g) = &pred.gaussians {
+        push_gaussians(&mut arrays, g)?;
     }
     write_atomically(dest, |tmp| {
         let refs: Vec<(&str, &Tensor)> = arrays.iter().map(|(k, t)| (*k, t)).collect();

@@ -47,9 +47,10 @@ pub struct Gaussians {
     pub means: Tensor,
     /// [B, N, 3]
     pub scales: Tensor,
-    /// [B, N, 4]: the quaternion the rasterizer and the PLY read as (w, x, y, z). RGC models fill it in that order.
-    /// DA3-GIANT's adapter is the one exception: it stores its (x, y, z, w) array (w ≥ 0) here unchanged, as the
-    /// reference feeds it to gsplat (spec d.3 step 6); kept only for parity with the reference's renders.
+    /// [B, N, 4]: the quaternion the rasterizer and the PLY read as (w, x, y, z). Fresh RGC heads fill it in that order.
+    /// DA3-GIANT's adapter, and RGC models that keep its head (`RgcConfig::kept_head`), store the adapter's
+    /// (x, y, z, w) array (w ≥ 0) here unchanged, as the reference feeds it to gsplat (spec d.3 step 6), so they
+    /// render as DA3 rendered them.
     pub rotations: Tensor,
     /// [B, N, 3, d_sh]
     pub harmonics: Tensor,

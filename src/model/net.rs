@@ -13,7 +13,7 @@ use super::camera::{decode_pose_encoding, encode_cameras, CameraDec, CameraEnc};
 use super::dpt::{mono_sky_fill, nested_combine, DptConfig, DualDpt, Dpt, GsDpt, GsDptOutput};
 use super::gs_adapter::{GaussianAdapter, GaussianAdapterConfig, Gaussians};
 use super::ref_view::RefViewStrategy;
-use super::rgc::rgc_gaussians;
+use super::rgc::{kept_head_gaussians, rgc_gaussians, ViewFrames};
 use super::{Recorder, Trace};
 use crate::config::{HeadConfig, HeadKind, ModelConfig, NetConfig};
 use crate::geometry::ray_pose::ray_pose_cameras;
@@ -227,9 +227,23 @@ impl Da3Net {
             let gs = self.gs_head.as_ref().context("this model has no Gaussian head (DA3-GIANT and RGC models have one)")?;
             let raw = gs.forward(&feats, images, ph, pw, h, w)?;
             out.gaussians = Some(match (&self.cfg.rgc, &self.gs_adapter) {
-                (Some(rgc), _) => {
+                (Some(rgc), adapter) => {
                     let ray = out.ray.as_ref().context("RGC Gaussians need a ray head (DualDPT)")?;
-                    rgc_gaussians(rgc, &raw, ray, &out.depth, images)?
+                    if rgc.kept_head {
+                        let adapter = adapter.as_ref().context("an RGC model with a kept Gaussian head needs its gs_adapter")?;
+                        // the camera decoder's encodings when it ran (differentiable), else the ray-pose cameras
+                        let frames = match &out.pose_enc {
+                            Some(p) => ViewFrames::from_pose_encoding(p, h, w)?,
+                            None => ViewFrames::from_cameras(
+                                out.cameras.as_ref().context("a kept Gaussian head needs predicted cameras")?,
+                                out.depth.dtype(),
+                                out.depth.device(),
+                            )?,
+                        };
+                        kept_head_gaussians(rgc, adapter.config(), &raw, ray, &out.depth, &frames)?
+                    } else {
+                        rgc_gaussians(rgc, &raw, ray, &out.depth, images)?
+                    }
                 }
                 (None, Some(adapter)) => {
                     let cams = out.cameras.as_ref().context("the Gaussian head needs predicted cameras")?;

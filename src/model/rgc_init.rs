@@ -1,7 +1,8 @@
 //! Turning a DA3 checkpoint into an RGC checkpoint (a normal model folder whose config.json says `"rgc"`).
 //!
-//! - DA3-GIANT (it has a GSDPT): the head is kept as it is; the RGC reads its scale, rotation and SH channels and
-//!   ignores its xy/depth offsets (the centre comes from the rays). Its SH already carry the colour, so
+//! - DA3-GIANT (it has a GSDPT): the head **and its adapter's parameterisation** are kept (`kept_head`): scales,
+//!   rotations, SH and opacities are DA3's own, turned to the world frame by the predicted camera; only the centres
+//!   come from the rays and depth (the xy offsets are ignored). Its SH already carry the colour, so
 //!   `colour_residual` is off.
 //! - Every other any-view model gets a new GSDPT of its own DPT head's sizes. Every tensor it shares in name and
 //!   shape with the depth head (projections, resize layers, `layer*_rn`, RefineNet chain, `output_conv1`, the 3×3
@@ -56,11 +57,11 @@ pub fn init_checkpoint(model: &str, out: &Path, sh_degree: usize, seed: u64) -> 
         .with_context(|| format!("cannot read {}", files.weights.display()))?;
     let (rgc, copied, initialised) = match (&net.gs_head, &net.gs_adapter) {
         (Some(_), Some(a)) => {
-            let rgc = RgcConfig { sh_degree: a.sh_degree, colour_residual: false, skip_channels: 2 * a.pred_offset_xy as usize };
+            let rgc = RgcConfig { sh_degree: a.sh_degree, colour_residual: false, skip_channels: 2 * a.pred_offset_xy as usize, kept_head: true };
             (rgc, Vec::new(), Vec::new())
         }
         _ => {
-            let rgc = RgcConfig { sh_degree, colour_residual: true, skip_channels: 0 };
+            let rgc = RgcConfig { sh_degree, colour_residual: true, skip_channels: 0, kept_head: false };
             let head = crate::config::HeadConfig { kind: HeadKind::GsDpt, output_dim: super::rgc::fresh_head_output_dim(&rgc), ..net.head.clone() };
             cfg_json["gs_head"] = json!({
                 "dim_in": head.dim_in, "output_dim": head.output_dim, "features": head.features, "out_channels": head.out_channels,
@@ -86,7 +87,9 @@ pub fn init_checkpoint(model: &str, out: &Path, sh_degree: usize, seed: u64) -> 
             (rgc, copied, initialised)
         }
     };
-    cfg_json["rgc"] = json!({"sh_degree": rgc.sh_degree, "colour_residual": rgc.colour_residual, "skip_channels": rgc.skip_channels});
+    cfg_json["rgc"] = json!({
+        "sh_degree": rgc.sh_degree, "colour_residual": rgc.colour_residual, "skip_channels": rgc.skip_channels, "kept_head": rgc.kept_head,
+    });
     // everything is built before the first file is written; the config goes last, so a folder without it is
     // never taken for a model
     let config_text = serde_json::to_string_pretty(&cfg_json)?;

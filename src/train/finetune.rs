@@ -216,9 +216,8 @@ pub fn make_renderer(choice: RendererChoice, device: &Device, adapter: Option<&s
             None => crate::pipeline::same_gpu_adapter(device)?,
         };
         let r = splat_wgpu::Renderer::with_config(&splat_wgpu::RendererConfig { adapter: chosen, ..Default::default() })?;
-        if !device.is_cpu() {
-            eprintln!("rasterizing on {} (pci {})", r.adapter_name(), r.pci_bus_id());
-        }
+        // said on every device: which adapter rasterizes decides the run's numbers (a GPU's or lavapipe's floats)
+        eprintln!("rasterizing on {} (pci {})", r.adapter_name(), r.pci_bus_id());
         Ok(r)
     };
     Ok(match choice {

@@ -5,7 +5,8 @@ use wgpu::util::DeviceExt;
 /// Environment variable that picks an adapter: `#N` (its index), `pci:DOMAIN:BUS:DEVICE.FUNCTION`, or a
 /// case-insensitive substring of the adapter's name or of its backend ("vulkan", "gl", "metal", "dx12").
 pub const ADAPTER_ENV: &str = "SPLAT_WGPU_ADAPTER";
-/// Set to 1 to ignore native float atomics and use the compare-and-swap loop (for testing that path).
+/// Set to 1 to report (and request) no native float atomics. The backward uses no float atomics any more (it is
+/// deterministic), so this only changes [`crate::Renderer::native_float_atomics`] and the device's features.
 pub const NO_FLOAT_ATOMICS_ENV: &str = "SPLAT_WGPU_NO_FLOAT_ATOMICS";
 
 pub struct Pipelines {
@@ -19,6 +20,8 @@ pub struct Pipelines {
     pub tile_ranges: wgpu::ComputePipeline,
     pub raster: wgpu::ComputePipeline,
     pub raster_bwd: wgpu::ComputePipeline,
+    pub grad_iota: wgpu::ComputePipeline,
+    pub grad_reduce: wgpu::ComputePipeline,
     pub project_bwd: wgpu::ComputePipeline,
 }
 
@@ -185,7 +188,7 @@ pub fn list_adapters() -> Vec<String> {
 pub struct RendererConfig {
     /// Which adapter: None reads `SPLAT_WGPU_ADAPTER` (parsed by [`AdapterChoice::parse`]), else picks the best.
     pub adapter: Option<AdapterChoice>,
-    /// Never use native float atomics (the backward pass then uses a compare-and-swap loop).
+    /// Do not request native float atomics (nothing uses them since the backward became deterministic).
     pub disable_float_atomics: bool,
     /// Pretend the device's storage-buffer binding limit is this many bytes (testing the splitting paths).
     pub max_binding_bytes: Option<u64>,
@@ -218,7 +221,7 @@ impl Context {
         if let Some(b) = cfg.max_binding_bytes {
             max_binding = max_binding.min(b.max(4096));
         }
-        let pipes = build_pipelines(&device, native);
+        let pipes = build_pipelines(&device);
         Ok(Self {
             device,
             queue,
@@ -358,7 +361,7 @@ impl Context {
     }
 }
 
-fn build_pipelines(device: &wgpu::Device, native: bool) -> Pipelines {
+fn build_pipelines(device: &wgpu::Device) -> Pipelines {
     let common = include_str!("shaders/common.wgsl");
     let module = |label: &str, src: &str| {
         device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(label), source: wgpu::ShaderSource::Wgsl(src.into()) })
@@ -380,8 +383,8 @@ fn build_pipelines(device: &wgpu::Device, native: bool) -> Pipelines {
     let scan = module("scan", include_str!("shaders/scan.wgsl"));
     let bin = module("bin", &with_common(include_str!("shaders/bin.wgsl")));
     let raster = module("raster", &with_common(include_str!("shaders/raster.wgsl")));
-    let atomics = if native { include_str!("shaders/atomic_native.wgsl") } else { include_str!("shaders/atomic_cas.wgsl") };
-    let rb = module("raster_bwd", &format!("{}\n{}\n{}", common, include_str!("shaders/raster_bwd.wgsl"), atomics));
+    let rb = module("raster_bwd", &with_common(include_str!("shaders/raster_bwd.wgsl")));
+    let gr = module("grad_reduce", &with_common(include_str!("shaders/grad_reduce.wgsl")));
     let pb = module("project_bwd", &format!("{common}\n{project}\n{}", include_str!("shaders/project_bwd.wgsl")));
     Pipelines {
         project_fwd: pipe(&pf, "main"),
@@ -394,6 +397,8 @@ fn build_pipelines(device: &wgpu::Device, native: bool) -> Pipelines {
         tile_ranges: pipe(&bin, "tile_ranges"),
         raster: pipe(&raster, "main"),
         raster_bwd: pipe(&rb, "main"),
+        grad_iota: pipe(&gr, "grad_iota"),
+        grad_reduce: pipe(&gr, "grad_reduce"),
         project_bwd: pipe(&pb, "main"),
     }
 }

@@ -34,7 +34,8 @@ impl Renderer {
         self.ctx.info.device_pci_bus_id.clone()
     }
 
-    /// Whether the backward pass uses native float atomics (else a compare-and-swap loop).
+    /// Whether the device was given native float atomics. The backward no longer uses float atomics (it writes
+    /// per-intersection gradients and sums them per Gaussian in a fixed order, so it is bit-deterministic).
     pub fn native_float_atomics(&self) -> bool {
         self.ctx.native_float_atomics
     }

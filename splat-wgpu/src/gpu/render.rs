@@ -1,5 +1,6 @@
 //! The GPU pipeline: project -> depth sort -> per band of tile rows: count, scan, one readback, map,
-//! tile sort, tile ranges, rasterize (and its backward) -> projection backward.
+//! tile sort, tile ranges, rasterize (and its backward: per-intersection gradients, sorted by Gaussian and
+//! summed in a fixed order) -> projection backward.
 use super::context::Context;
 use crate::cpu::project::CamConsts;
 use crate::types::{sh_coeffs, Camera, Gaussians, Gradients, OutputGrads, RenderOptions, RenderOutput, TILE};
@@ -215,13 +216,45 @@ impl Context {
         }
         let gout = self.storage_init("grad out", bytemuck::cast_slice(&v));
         let g2d = self.storage("grad2d", n as u64 * GRAD2D_STRIDE * 4);
-        let mut enc = self.encoder();
-        for band in &kept.bands {
-            let u = self.uniform(&band.frame);
-            let bg = self.bind(&self.pipes.raster_bwd, &[(0, &u), (1, &kept.proj), (2, &band.gids), (3, &band.ranges), (4, &kept.pixel_state), (5, &gout), (6, &g2d)]);
-            self.dispatch_xy(&mut enc, &self.pipes.raster_bwd, &bg, kept.tiles_x, band.rows.1 - band.rows.0);
+        // Deterministic accumulation, no float atomics. Per band: the raster backward writes each intersection's
+        // gradient (its tile's pixels summed in a fixed order) to `isect grad` at the intersection's position in the
+        // tile-sorted list; the positions are stably sorted by Gaussian id, `tile_ranges` finds each id's run, and
+        // `grad_reduce` adds a Gaussian's runs in list order to grad2d. Bands are added in their kept order.
+        let m_max = kept.bands.iter().map(|b| b.frame.band[3]).max().unwrap_or(0) as u64;
+        if m_max > 0 {
+            let part = self.storage("isect grad", m_max * GRAD2D_STRIDE * 4);
+            let keys = self.storage("isect gid keys", m_max * 4);
+            let order = self.storage("isect order", m_max * 4);
+            let tk = self.storage("sort tmp keys", m_max * 4);
+            let tv = self.storage("sort tmp vals", m_max * 4);
+            let granges = self.storage("gid ranges", n as u64 * 8);
+            let gid_bits = 32 - (n as u32).leading_zeros();
+            for band in &kept.bands {
+                let m = band.frame.band[3];
+                if m == 0 {
+                    continue;
+                }
+                let u = self.uniform(&band.frame);
+                let mut enc = self.encoder();
+                // Positions a tile never reaches must read as zero; ids without intersections get an empty range.
+                enc.clear_buffer(&part, 0, Some(m as u64 * GRAD2D_STRIDE * 4));
+                enc.clear_buffer(&granges, 0, None);
+                let bg = self.bind(
+                    &self.pipes.raster_bwd,
+                    &[(0, &u), (1, &kept.proj), (2, &band.gids), (3, &band.ranges), (4, &kept.pixel_state), (5, &gout), (6, &part)],
+                );
+                self.dispatch_xy(&mut enc, &self.pipes.raster_bwd, &bg, kept.tiles_x, band.rows.1 - band.rows.0);
+                enc.copy_buffer_to_buffer(&band.gids, 0, &keys, 0, m as u64 * 4);
+                let bg = self.bind(&self.pipes.grad_iota, &[(0, &u), (2, &order)]);
+                self.dispatch(&mut enc, &self.pipes.grad_iota, &bg, m.div_ceil(256));
+                self.radix_sort(&mut enc, &keys, &order, &tk, &tv, m, gid_bits);
+                let bg = self.bind(&self.pipes.tile_ranges, &[(0, &u), (3, &granges), (4, &keys)]);
+                self.dispatch(&mut enc, &self.pipes.tile_ranges, &bg, m.div_ceil(256));
+                let bg = self.bind(&self.pipes.grad_reduce, &[(0, &u), (1, &granges), (2, &order), (3, &part), (4, &g2d)]);
+                self.dispatch(&mut enc, &self.pipes.grad_reduce, &bg, (n as u32).div_ceil(256));
+                self.queue.submit([enc.finish()]);
+            }
         }
-        self.queue.submit([enc.finish()]);
         self.projection_backward(kept, &g2d)
     }
 
@@ -303,8 +336,10 @@ impl Context {
         let state = self.storage("pixel state", npix as u64 * 8);
         let mut kept_bands = Vec::new();
 
-        // Bands of tile rows, split in halves while a band's intersections exceed the cap.
-        let cap = (max_b / 4).min(o.max_intersections_per_pass.map(|c| c as u64).unwrap_or(u64::MAX)).min(u32::MAX as u64 / 2);
+        // Bands of tile rows, split in halves while a band's intersections exceed the cap. A kept forward's backward
+        // binds GRAD2D_STRIDE floats per intersection of a band (`isect grad`), so its cap is 10 times lower.
+        let per_isect = if keep { GRAD2D_STRIDE * 4 } else { 4 };
+        let cap = (max_b / per_isect).min(o.max_intersections_per_pass.map(|c| c as u64).unwrap_or(u64::MAX)).min(u32::MAX as u64 / 2);
         let counts = self.storage("isect counts", (n as u64 + 1) * 4);
         let mut bands = vec![(0u32, tiles_y)];
         let (mut passes, mut total_isect) = (0u32, 0u64);

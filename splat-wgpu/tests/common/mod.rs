@@ -134,3 +134,33 @@ pub fn json_gaussians(s: &Value) -> GaussiansOf<f64> {
         sh_degree: s["sh_degree"].as_u64().unwrap() as u32,
     }
 }
+
+/// Every gradient (Gaussians and w2c) as raw f32 bits, NaN-safe, for bit-for-bit comparisons of GPU backwards.
+pub fn grad_bits(g: &splat_wgpu::Gradients) -> Vec<u32> {
+    g.means
+        .iter()
+        .flatten()
+        .chain(g.quats_wxyz.iter().flatten())
+        .chain(g.scales.iter().flatten())
+        .chain(g.opacities.iter())
+        .chain(g.sh.iter().flatten())
+        .chain(g.w2c.iter().flatten())
+        .map(|v| v.to_bits())
+        .collect()
+}
+
+/// Panics with the number of differing entries (and the first) unless two backwards agree bit for bit.
+pub fn assert_same_bits(a: &splat_wgpu::Gradients, b: &splat_wgpu::Gradients, what: &str) {
+    let (x, y) = (grad_bits(a), grad_bits(b));
+    assert_eq!(x.len(), y.len(), "{what}: gradient sizes differ");
+    let diff: Vec<usize> = (0..x.len()).filter(|&i| x[i] != y[i]).collect();
+    if let Some(&i) = diff.first() {
+        panic!(
+            "{what}: {} of {} gradient entries differ in their bits; first at {i}: {:e} vs {:e}",
+            diff.len(),
+            x.len(),
+            f32::from_bits(x[i]),
+            f32::from_bits(y[i])
+        );
+    }
+}

@@ -2,15 +2,19 @@
 // each group owning 32 pixels of the tile. Gaussians are taken in batches of 32 from the back; in a batch,
 // thread t of a group owns Gaussian t and meets pixel p at step p + t (diagonal schedule), so every pixel
 // still sees the batch back to front while each thread sums its Gaussian's gradient over the group's
-// pixels in registers. T is recovered by division. One float atomic per gradient component per thread
-// and batch goes to grad2d (stride 10: xy, conic abc, opacity, rgb, depth).
+// pixels in registers. T is recovered by division. The 8 groups' sums of a Gaussian are then added in
+// workgroup memory in a fixed order (group 0 to 7) and written, without atomics, to isect_grad at the
+// intersection's position in the band's tile-sorted list (stride 10: xy, conic abc, opacity, rgb, depth).
+// Every position belongs to one tile and one batch, so each is written once; positions a tile never reaches
+// stay as the host cleared them (zero). grad_reduce.wgsl then sums each Gaussian's positions in list order,
+// so the backward is bit-deterministic.
 @group(0) @binding(0) var<uniform> frame: Frame;
 @group(0) @binding(1) var<storage, read> proj: array<f32>;
 @group(0) @binding(2) var<storage, read> isect_gid: array<u32>;
 @group(0) @binding(3) var<storage, read> ranges: array<u32>;
 @group(0) @binding(4) var<storage, read> state: array<u32>;
 @group(0) @binding(5) var<storage, read> grad_out: array<f32>;   // per pixel: rgb, alpha, depth
-// binding 6 (grad2d) and add_grad() are prepended by the host: native atomic<f32> or a CAS loop.
+@group(0) @binding(6) var<storage, read_write> isect_grad: array<f32>;  // 10 per intersection of the band
 
 const BATCH: u32 = 32u;
 
@@ -24,7 +28,10 @@ var<workgroup> px_tail: array<f32, 256>;
 var<workgroup> s_xy: array<vec2<f32>, BATCH>;
 var<workgroup> s_conic_op: array<vec4<f32>, BATCH>;
 var<workgroup> s_color_depth: array<vec4<f32>, BATCH>;
-var<workgroup> s_gid: array<u32, BATCH>;
+// The fixed-order sum over the 8 groups, 5 components at a time (about 14.3 KiB of workgroup memory in all,
+// under the 16 KiB WebGPU default).
+var<workgroup> s_red4: array<vec4<f32>, 256>;
+var<workgroup> s_red1: array<f32, 256>;
 var<workgroup> max_last: atomic<u32>;
 var<workgroup> s_flag: u32;
 
@@ -75,7 +82,6 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
         if (li < count) {
             let gid = isect_gid[hi - 1u - li];  // lane 0 = back-most
             let o = gid * PROJ_STRIDE;
-            s_gid[li] = gid;
             s_xy[li] = vec2<f32>(proj[o], proj[o + 1u]);
             s_conic_op[li] = vec4<f32>(proj[o + 2u], proj[o + 3u], proj[o + 4u], proj[o + 5u]);
             s_color_depth[li] = vec4<f32>(proj[o + 6u], proj[o + 7u], proj[o + 8u], proj[o + 9u]);
@@ -93,7 +99,6 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
         var g_op = 0.0;
         var g_col = vec3<f32>(0.0);
         var g_dep = 0.0;
-        var touched = false;
         for (var step = 0u; step < 2u * BATCH - 1u; step++) {
             if (mine && step >= lane && step - lane < BATCH) {
                 let q = group * BATCH + (step - lane);  // pixel index in the tile
@@ -105,7 +110,6 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
                     let raw = co.w * vis;
                     let alpha = min(amax, raw);
                     if (sigma >= 0.0 && alpha >= amin) {
-                        touched = true;
                         let one_m = 1.0 - alpha;
                         let tj = px_t[q] / one_m;
                         let w = alpha * tj;
@@ -127,18 +131,40 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
             }
             workgroupBarrier();
         }
-        if (touched) {
-            let gb = s_gid[lane] * 10u;
-            add_grad(gb, g_xy.x);
-            add_grad(gb + 1u, g_xy.y);
-            add_grad(gb + 2u, g_con.x);
-            add_grad(gb + 3u, g_con.y);
-            add_grad(gb + 4u, g_con.z);
-            add_grad(gb + 5u, g_op);
-            add_grad(gb + 6u, g_col.x);
-            add_grad(gb + 7u, g_col.y);
-            add_grad(gb + 8u, g_col.z);
-            add_grad(gb + 9u, g_dep);
+        // Sum over the groups in a fixed order: thread `lane` of group 0 adds groups 0..7 of its lane.
+        s_red4[li] = vec4<f32>(g_xy, g_con.xy);
+        s_red1[li] = g_con.z;
+        workgroupBarrier();
+        let ob = 10u * j;  // used where li < count, i.e. li == lane in group 0: j is that Gaussian's position
+        if (li < count) {
+            var a = s_red4[li];
+            var b = s_red1[li];
+            for (var k = 1u; k < 256u / BATCH; k++) {
+                a += s_red4[k * BATCH + li];
+                b += s_red1[k * BATCH + li];
+            }
+            isect_grad[ob] = a.x;
+            isect_grad[ob + 1u] = a.y;
+            isect_grad[ob + 2u] = a.z;
+            isect_grad[ob + 3u] = a.w;
+            isect_grad[ob + 4u] = b;
+        }
+        workgroupBarrier();
+        s_red4[li] = vec4<f32>(g_op, g_col);
+        s_red1[li] = g_dep;
+        workgroupBarrier();
+        if (li < count) {
+            var a = s_red4[li];
+            var b = s_red1[li];
+            for (var k = 1u; k < 256u / BATCH; k++) {
+                a += s_red4[k * BATCH + li];
+                b += s_red1[k * BATCH + li];
+            }
+            isect_grad[ob + 5u] = a.x;
+            isect_grad[ob + 6u] = a.y;
+            isect_grad[ob + 7u] = a.z;
+            isect_grad[ob + 8u] = a.w;
+            isect_grad[ob + 9u] = b;
         }
         hi = lo;
     }

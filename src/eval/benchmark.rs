@@ -315,7 +315,9 @@ pub fn model_labels(models: &[String]) -> Vec<String> {
 
 fn summary_line(r: &SceneResult) -> String {
     let img = mean_metrics(&r.images.iter().map(|(_, m)| m.clone()).collect::<Vec<_>>());
-    let img = img.map(|m| format!("PSNR {:.2} SSIM {:.3}", m.psnr, m.ssim)).unwrap_or_else(|| "no renders".into());
+    let img = img
+        .map(|m| format!("PSNR {:.2} SSIM {}", m.psnr, m.ssim.map_or("-".into(), |v| format!("{v:.3}"))))
+        .unwrap_or_else(|| "no renders".into());
     format!("{img}, first-view AUC@10 {:.3}, all-pairs AUC@30 {:.3}", r.pose.first_view.auc[1], auc30(&r.pose))
 }
 

@@ -63,7 +63,7 @@ pub fn summarise(rows: &[SceneResult]) -> Summary {
     let thresholds: Vec<u32> = rows.first().map(|r| r.pose.all_pairs_auc.iter().map(|x| x.0).collect()).unwrap_or_default();
     Summary {
         psnr: mean_opt(&|r| img(r).map(|m| m.psnr)),
-        ssim: mean_opt(&|r| img(r).map(|m| m.ssim)),
+        ssim: mean_opt(&|r| img(r).and_then(|m| m.ssim)),
         lpips: mean_opt(&|r| img(r).and_then(|m| m.lpips_vgg)),
         // YoNoSplat's dataset figure: the trapezoid AUC over the scenes' mean errors (one scene: over its views)
         first_view_auc: {

@@ -104,6 +104,11 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     let views = inputs::collect(&args.inputs, &input_options)?;
     let engine = Engine::load(&args.model, device)?;
     eprintln!("loaded model {} in {:.2}s", engine.origin, engine.load_time.as_secs_f64());
+    // an RGC model's Gaussians are its product: results.npz carries them whenever it is written
+    let options = ReconstructOptions {
+        infer_gs: options.infer_gs || (formats.contains(&ExportFormat::Npz) && engine.model.main_net().config().rgc.is_some()),
+        ..options
+    };
     let known = conditioning.as_ref().or(views.cameras.as_ref());
     let run = engine.reconstruct_views(&views.paths, &views.names, known, &options)?;
     std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;

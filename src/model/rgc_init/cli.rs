@@ -25,13 +25,16 @@ pub struct RgcInitArgs {
 /// Runs `nodrift3r rgc-init`.
 pub fn run(args: RgcInitArgs) -> Result<()> {
     let init = init_checkpoint(&args.model, &args.output, args.sh_degree, args.seed)?;
+    let head = if init.rgc.kept_head {
+        "kept DA3-GIANT's Gaussian head and its adapter's parameterisation".to_string()
+    } else {
+        format!("{} Gaussian-head tensors copied from the depth head, {} initialised", init.copied.len(), init.initialised.len())
+    };
     println!(
-        "wrote the RGC model {} (SH degree {}, colour residual {}): {} Gaussian-head tensors copied from the depth head, {} initialised",
+        "wrote the RGC model {} (SH degree {}, colour residual {}): {head}",
         args.output.display(),
         init.rgc.sh_degree,
-        init.rgc.colour_residual,
-        init.copied.len(),
-        init.initialised.len()
+        init.rgc.colour_residual
     );
     Ok(())
 }

@@ -7,6 +7,7 @@
 //! - `model`      — backbone (DINOv2 + cross-view attention), heads, camera enc/dec, Gaussian adapter
 //! - `geometry`   — poses, quaternions, the ray->pose solver, depth->points
 //! - `export`     — npz / cameras.json / ply writers
+//! - `prediction_source` — where a prediction comes from: the network or a replay of the ground truth
 //! - `view`       — the local web viewer (`nodrift3r view`)
 //! - `hugepages`  — the binary's allocator (large blocks on transparent huge pages)
 pub mod model;
@@ -17,6 +18,7 @@ pub mod preprocess;
 pub mod export;
 pub mod inputs;
 pub mod prediction;
+pub mod prediction_source;
 pub mod progress;
 pub mod bench;
 pub mod hugepages;

@@ -171,6 +171,14 @@ pub fn exact_depth(w2c: &Matrix4<f64>, fx: f64, fy: f64, cx: f64, cy: f64, width
     out
 }
 
+/// The Gaussians [`generate_as`] renders for `spec`: the [`room`] textured by `spec.texture` at `spec.resolution`.
+/// A scene folder holds no Gaussians; these regenerate them exactly (the seed moves only the `Drift` path, never the
+/// room), e.g. to replay the ground truth as a prediction whose scores are known.
+pub fn scene_gaussians(spec: &SyntheticSpec) -> Result<Gaussians> {
+    let texture = image::open(&spec.texture).with_context(|| format!("cannot read the texture {}", spec.texture.display()))?.to_rgb8();
+    Ok(room(&texture, spec.resolution))
+}
+
 /// Renders the scene into `out` in the cameras.json layout; see [`generate_as`].
 pub fn generate(spec: &SyntheticSpec, out: &Path) -> Result<CameraFile> {
     generate_as(spec, out, Layout::CamerasJson)
@@ -182,8 +190,7 @@ pub fn generate(spec: &SyntheticSpec, out: &Path) -> Result<CameraFile> {
 pub fn generate_as(spec: &SyntheticSpec, out: &Path, layout: Layout) -> Result<CameraFile> {
     ensure!(spec.frames >= 1 && spec.width > 0 && spec.height > 0, "a synthetic scene needs frames and a size");
     ensure!(spec.fov_deg > 0.0 && spec.fov_deg < 170.0, "field of view {} is not in (0, 170) degrees", spec.fov_deg);
-    let texture = image::open(&spec.texture).with_context(|| format!("cannot read the texture {}", spec.texture.display()))?.to_rgb8();
-    let scene = room(&texture, spec.resolution);
+    let scene = scene_gaussians(spec)?;
     let frames_dir = if layout == Layout::Colmap { out.join("images") } else { out.to_path_buf() };
     std::fs::create_dir_all(&frames_dir).with_context(|| format!("cannot create {}", frames_dir.display()))?;
     let mut depths = std::collections::HashMap::new();

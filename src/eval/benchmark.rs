@@ -11,6 +11,9 @@
 //! the Sim(3) (Umeyama, evo's convention) taking the true context camera centres onto the predicted ones; `refine`
 //! starts there and optimises the target pose photometrically with the Gaussians frozen (NoPoSplat's test-time pose
 //! alignment, [`super::refine`]).
+//!
+//! The prediction enters through [`ViewPredictor`] ([`evaluate_scene`]): the network ([`Engine`]) for `run`, or a
+//! replay of the ground truth ([`crate::prediction_source::GroundTruthReplay`]) for checks with known answers.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -23,13 +26,14 @@ use serde_json::{json, Value};
 use super::image_metrics::{mean_metrics, ImageEvaluator, ImageMetrics, RgbImageF64};
 use super::pose_metrics::{camera_centre, pose_metrics, trapezoid_auc, PoseMetrics};
 use super::refine::{refine_pose, RefineOptions};
-use crate::data::Scene;
+use crate::data::{Frame, Scene};
 use crate::export::write_atomically;
 use crate::geometry::affine_inverse;
 use crate::geometry::umeyama::{umeyama_alignment, Sim3};
-use crate::pipeline::{ComputeDevice, Engine, ReconstructOptions};
+use crate::pipeline::{ComputeDevice, Engine};
+use crate::prediction_source::{ViewPredictor, ViewRequest};
 use crate::preprocess::{load_rgb8, preprocess, ResizeMethod};
-use crate::train::render_op::{pack_gaussians, Intrinsics, RasterBackend, SplatRenderer};
+use crate::train::render_op::{pack_prediction_gaussians, Intrinsics, RasterBackend, SplatRenderer};
 
 /// How target cameras reach the predicted frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -142,6 +146,9 @@ pub struct SceneResult {
     pub targets: Vec<usize>,
     pub pose: PoseMetrics,
     pub images: Vec<(String, ImageMetrics)>,
+    /// the w2c each target was rendered from (in the predicted frame, after refinement on that route), in
+    /// `targets` order; empty when nothing was rendered
+    pub target_cameras: Vec<Matrix4<f64>>,
     pub depth: Option<DepthMetrics>,
     pub seconds: f64,
 }
@@ -166,19 +173,6 @@ fn scene_depths(scene: &Scene) -> Option<std::collections::HashMap<String, Tenso
     candle_core::safetensors::load(dir.join("depth.safetensors"), &Device::Cpu).ok()
 }
 
-/// Every Gaussian of a prediction with all its SH bands, packed for the render op.
-fn packed_gaussians(g: &crate::prediction::Gaussians) -> Result<Tensor> {
-    let n = g.means.dim(1)?;
-    let f32_ = |t: &Tensor| t.to_dtype(DType::F32);
-    Ok(pack_gaussians(
-        &f32_(&g.means.squeeze(0)?)?,
-        &f32_(&g.rotations.squeeze(0)?)?,
-        &f32_(&g.scales.squeeze(0)?)?,
-        &f32_(&g.opacities.reshape(n)?)?,
-        &f32_(&g.harmonics.squeeze(0)?.transpose(1, 2)?.contiguous()?)?,
-    )?)
-}
-
 fn to_hwc(img: &image::RgbImage) -> Result<Tensor> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let data: Vec<f32> = img.as_raw().iter().map(|&v| v as f32 / 255.0).collect();
@@ -196,22 +190,22 @@ fn safe(s: &str) -> String {
     s.chars().map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') { c } else { '_' }).take(80).collect()
 }
 
-/// Evaluates one scene at one view count with a loaded model.
-fn evaluate_scene(cfg: &EvalConfig, engine: &Engine, label: &str, scene: &Scene, views: usize, evaluator: &ImageEvaluator) -> Result<SceneResult> {
+/// Evaluates one scene at one view count with the prediction of `source` for its context views (the network for
+/// `run`; any [`ViewPredictor`]); renders go under `cfg.out/renders/label/`.
+pub fn evaluate_scene(
+    cfg: &EvalConfig,
+    source: &dyn ViewPredictor,
+    label: &str,
+    scene: &Scene,
+    views: usize,
+    evaluator: &ImageEvaluator,
+) -> Result<SceneResult> {
     let t0 = std::time::Instant::now();
     let (context, targets) = evaluation_frames(scene.frames.len(), views, cfg.targets)?;
-    let paths: Vec<PathBuf> = context.iter().map(|&i| scene.frames[i].image.clone()).collect();
-    let has_gs = engine.model.main_net().config().gs_head.is_some() || engine.model.main_net().config().rgc.is_some();
-    let opts = ReconstructOptions {
-        process_res: cfg.res,
-        method: cfg.resize,
-        strategy: crate::model::ref_view::RefViewStrategy::First,
-        infer_gs: has_gs,
-        seed: cfg.seed,
-        ..Default::default()
-    };
-    let run = engine.reconstruct_files(&paths, None, &opts).with_context(|| format!("scene `{}` at {views} views", scene.name))?;
-    let pred = &run.prediction;
+    let frames: Vec<Frame> = context.iter().map(|&i| scene.frames[i].clone()).collect();
+    let request = ViewRequest { frames: &frames, process_res: cfg.res, method: cfg.resize, seed: cfg.seed };
+    let prediction = source.predict(&request).with_context(|| format!("scene `{}` at {views} views", scene.name))?;
+    let pred = &prediction;
     let pred_ctx: Vec<Matrix4<f64>> =
         pred.extrinsics.as_ref().context("the model predicts no cameras; eval needs an any-view model")?.iter().map(w2c4).collect();
     let gt_ctx: Vec<Matrix4<f64>> = context.iter().map(|&i| scene.frames[i].w2c).collect();
@@ -241,8 +235,9 @@ fn evaluate_scene(cfg: &EvalConfig, engine: &Engine, label: &str, scene: &Scene,
     };
 
     let mut images = Vec::new();
+    let mut target_cameras = Vec::new();
     if let (Some(g), false) = (&pred.gaussians, targets.is_empty()) {
-        let packed = packed_gaussians(g)?;
+        let packed = pack_prediction_gaussians(g)?;
         // the targets through the same preprocessing as the context views
         let raw: Vec<image::RgbImage> = targets.iter().map(|&i| load_rgb8(&scene.frames[i].image)).collect::<Result<_>>()?;
         let ks: Vec<[[f64; 3]; 3]> = targets.iter().map(|&i| std::array::from_fn(|r| std::array::from_fn(|c| scene.frames[i].k[(r, c)]))).collect();
@@ -259,6 +254,7 @@ fn evaluate_scene(cfg: &EvalConfig, engine: &Engine, label: &str, scene: &Scene,
             if cfg.route == TargetRoute::Refine {
                 w2c = refine_pose(&renderer, &packed, &w2c, intr, &target, &cfg.refine)?.w2c;
             }
+            target_cameras.push(w2c);
             let cam: Vec<f32> = (0..3).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| w2c[(r, c)] as f32).collect();
             // on the Gaussians' device (the render op takes both inputs from one device)
             let cam = Tensor::from_vec(cam, (1, 3, 4), packed.device())?.to_dtype(packed.dtype())?;
@@ -281,7 +277,7 @@ fn evaluate_scene(cfg: &EvalConfig, engine: &Engine, label: &str, scene: &Scene,
             images.push((name, m));
         }
     }
-    Ok(SceneResult { scene: scene.name.clone(), context, targets, pose, images, depth, seconds: t0.elapsed().as_secs_f64() })
+    Ok(SceneResult { scene: scene.name.clone(), context, targets, pose, images, target_cameras, depth, seconds: t0.elapsed().as_secs_f64() })
 }
 
 /// Runs the evaluation and writes `metrics.json`, `table.md`, `drift.png` and the renders into `cfg.out`.

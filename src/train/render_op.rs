@@ -79,6 +79,20 @@ pub fn pack_gaussians(means: &Tensor, quats_wxyz: &Tensor, scales: &Tensor, opac
     Ok(Tensor::cat(&[means, quats_wxyz, scales, &opacities.unsqueeze(1)?, &sh.reshape((n, 3 * k))?], 1)?)
 }
 
+/// [`pack_gaussians`] of a prediction's Gaussians (`[1, N, ...]`, harmonics `[1, N, 3, K]`) with every SH band,
+/// in f32: the one packing evaluation and the ground-truth replay render from.
+pub fn pack_prediction_gaussians(g: &crate::prediction::Gaussians) -> Result<Tensor> {
+    let n = g.means.dim(1)?;
+    let f32_ = |t: &Tensor| t.to_dtype(DType::F32);
+    pack_gaussians(
+        &f32_(&g.means.squeeze(0)?)?,
+        &f32_(&g.rotations.squeeze(0)?)?,
+        &f32_(&g.scales.squeeze(0)?)?,
+        &f32_(&g.opacities.reshape(n)?)?,
+        &f32_(&g.harmonics.squeeze(0)?.transpose(1, 2)?.contiguous()?)?,
+    )
+}
+
 impl SplatRenderer {
     /// Renders the packed Gaussians `[N, 11 + 3K]` from every camera (`w2c` [V, 3, 4], one `Intrinsics` each):
     /// `[V, H, W, 5]`, differentiable in both tensor inputs.

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 
 use super::image_metrics::{mean_metrics, ImageMetrics};
 use super::pose_metrics::{trapezoid_auc, PoseMetrics};
+use nalgebra::Matrix4;
 
 /// Depth accuracy after per-view median scaling (the prediction is up to scale): AbsRel and δ < 1.25 over pixels
 /// with true depth > 0.
@@ -23,6 +24,9 @@ pub struct SceneResult {
     pub targets: Vec<usize>,
     pub pose: PoseMetrics,
     pub images: Vec<(String, ImageMetrics)>,
+    /// the w2c each target was rendered from (in the predicted frame, after refinement on that route), in
+    /// `targets` order; empty when nothing was rendered
+    pub target_cameras: Vec<Matrix4<f64>>,
     pub depth: Option<DepthMetrics>,
     pub seconds: f64,
 }

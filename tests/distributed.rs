@@ -87,6 +87,12 @@ fn model_bytes(out: &Path) -> Vec<u8> {
     std::fs::read(out.join("model/model.safetensors")).unwrap()
 }
 
+/// A finished 4-step run's folder as if the run had been killed after its step-2 checkpoint.
+fn rewind_to_step_2(out: &Path) {
+    std::fs::remove_dir_all(out.join("checkpoints/step-0000004")).unwrap();
+    std::fs::remove_dir_all(out.join("model")).unwrap();
+}
+
 #[test]
 fn a_world_of_two_takes_the_steps_of_one_process_accumulating_two() {
     let dir = temp("equal");
@@ -120,17 +126,34 @@ fn a_world_of_two_takes_the_steps_of_one_process_accumulating_two() {
     assert!(checkpoint(&single.out) == checkpoint(&world_out), "the same optimizer moments");
 
     // resume: as if killed after the step-2 checkpoint; rank 0 restores it and hands it to rank 1
-    std::fs::remove_dir_all(world_out.join("checkpoints/step-0000004")).unwrap();
-    std::fs::remove_dir_all(world_out.join("model")).unwrap();
-    let mut resume = config(&world_out, &data, steps, 1);
-    resume.resume = true;
-    let results = run_world(vec![resume.clone(), resume]);
+    rewind_to_step_2(&world_out);
+    let resumed = |out: &Path, accumulate: usize| FinetuneConfig { resume: true, ..config(out, &data, steps, accumulate) };
+    let results = run_world(vec![resumed(&world_out, 1), resumed(&world_out, 1)]);
     for (r, res) in results.into_iter().enumerate() {
         let s = res.unwrap_or_else(|e| panic!("rank {r}: {e:#}"));
         assert_eq!((s.resumed_from, s.steps_run), (Some(2), 2), "rank {r}");
     }
     assert_eq!(read_log(&world_out), a, "the resumed world's log");
-    assert!(model_bytes(&single.out) == model_bytes(&world_out), "the resumed world ends with the same weights");
+    let weights = model_bytes(&single.out);
+    assert!(weights == model_bytes(&world_out), "the resumed world ends with the same weights");
+
+    // resume on another number of ranks with the same W·A (README, "Training on several GPUs"): the world's step-2
+    // checkpoint continued by one process accumulating 2, and the single process's by a world of 2; a W·A that
+    // changes is refused before any step (the one-process runs reuse the first run's scenes: the same data)
+    rewind_to_step_2(&world_out);
+    let e = format!("{:#}", run(&resumed(&world_out, 1), &scenes, oracle.as_ref()).unwrap_err());
+    assert!(e.contains("other settings"), "W·A 2 -> 1: {e}");
+    let s = run(&resumed(&world_out, 2), &scenes, oracle.as_ref()).unwrap();
+    assert_eq!((s.resumed_from, s.steps_run), (Some(2), 2));
+    assert_eq!(read_log(&world_out), a, "W = 2 -> 1: the log");
+    assert!(weights == model_bytes(&world_out), "W = 2 -> 1: the weights");
+    rewind_to_step_2(&single.out);
+    for (r, res) in run_world(vec![resumed(&single.out, 1), resumed(&single.out, 1)]).into_iter().enumerate() {
+        let s = res.unwrap_or_else(|e| panic!("rank {r}: {e:#}"));
+        assert_eq!((s.resumed_from, s.steps_run), (Some(2), 2), "rank {r}");
+    }
+    assert_eq!(read_log(&single.out), a, "W = 1 -> 2: the log");
+    assert!(weights == model_bytes(&single.out), "W = 1 -> 2: the weights");
 
     // only rank 0 writes: with rank 1 pointed at a folder of its own (and an RGC model, so nobody makes
     // OUT/init), that folder is never even created

@@ -1,6 +1,6 @@
 //! `finetune` end to end on a tiny model (the seeded any-view fixture, turned into an RGC model) and synthetic scenes
-//! with exact cameras: learning, the ray-loss path, resumption after SIGKILL, the output model, freezing, NaN stops
-//! and bad data.
+//! with exact cameras: learning (context views and held-out views under `eval`), the overlap curriculum in the loop,
+//! the ray-loss path, resumption after SIGKILL, the output model, freezing, NaN stops and bad data.
 
 mod common;
 
@@ -9,9 +9,17 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use candle_core::Device;
+use common::schedule_fixture as fx;
+use nodrift3r::data::dataset::load_dataset;
+use nodrift3r::data::Scene;
+use nodrift3r::eval::benchmark::{summarise, EvalConfig, TargetRoute};
+use nodrift3r::pipeline::ComputeDevice;
 use nodrift3r::train::finetune::{prepare, run, FinetuneConfig, Freeze};
 use nodrift3r::train::losses::LossWeights;
+use nodrift3r::train::overlap::load_overlap_model;
+use nodrift3r::train::render_op::RasterBackend;
 use nodrift3r::train::report::StepRecord;
+use nodrift3r::train::viewpoints::ViewpointSchedule;
 
 const BIN: &str = env!("CARGO_BIN_EXE_nodrift3r");
 
@@ -36,8 +44,49 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
 
+/// Views of the training walk `walk(_, n)` that the run never loaded: the walk of 2n−1 frames follows the same path
+/// twice as densely (its frame 2i, at t = 2i/(2n−2), is training frame i), so its odd frames are new. Each clip is
+/// 7 of its frames from an even one: `eval` at 2 views takes the first and last (training frames k and k+3, 3 apart
+/// like the run's clips) as context and the middle, odd, frame as the target.
+fn held_out_clips(dir: &Path, n: usize) -> Vec<Scene> {
+    let dense = load_dataset(&[common::train::walk(dir, 2 * n - 1)]).unwrap().remove(0);
+    (0..=dense.frames.len() - 7)
+        .step_by(4)
+        .map(|s| Scene { name: format!("from-{s:02}"), source: dense.source.clone(), frames: dense.frames[s..s + 7].to_vec() })
+        .collect()
+}
+
+/// `eval`'s mean target PSNR of each model on `clips`: 2 context views and 1 target per clip, the target camera
+/// aligned into the predicted frame (the `aligned` route), at the run's resolution, CPU rasterizer, no LPIPS.
+fn eval_target_psnr(train: &FinetuneConfig, models: &[&Path], clips: &[Scene], out: &Path) -> Vec<f64> {
+    let cfg = EvalConfig {
+        models: models.iter().map(|m| m.to_str().unwrap().to_string()).collect(),
+        views: vec![2],
+        targets: 1,
+        res: train.res,
+        resize: train.resize,
+        route: TargetRoute::Aligned,
+        refine: Default::default(),
+        lpips: false,
+        backend: RasterBackend::CpuF32,
+        out: out.to_path_buf(),
+        seed: 0,
+    };
+    let results = nodrift3r::eval::benchmark::run(&cfg, clips, ComputeDevice::Cpu).unwrap();
+    results.iter().map(|r| summarise(&r.by_views[&2]).psnr.expect("an RGC model renders the targets")).collect()
+}
+
+/// How much training must raise `eval`'s PSNR on held-out views. Before training the RGC model's rays, depth and
+/// cameras are random and its Gaussians mostly miss the view (its context renders score 6.4 dB in the first
+/// steps). The run renders a target inside every clip from its true camera, the same
+/// kind of view as these (one frame inside a 3-frame interval), and lifts the context views by 8.6 dB (6.4 -> 15).
+/// A trainer that does not learn leaves the weights, hence this PSNR, unchanged (a gain of 0), one that diverges
+/// lowers it, and the run is deterministic, so the margin needs no room for noise: 2 dB (the targets' MSE down by
+/// more than a third) asks a working trainer to carry about a quarter of the context views' gain to unseen views.
+const HELD_OUT_GAIN_DB: f64 = 2.0;
+
 #[test]
-fn the_loss_falls_and_the_context_views_render_better() {
+fn the_loss_falls_and_the_context_and_held_out_views_render_better() {
     let dir = temp("learn");
     let data = scene(&dir, 24);
     let cfg = config(&dir.join("out"), &data, 40);
@@ -61,6 +110,15 @@ fn the_loss_falls_and_the_context_views_render_better() {
     assert!(image::open(cfg.out.join("val/step-40.png")).is_ok(), "a validation image at the end");
     assert!(cfg.out.join("checkpoints/step-0000040/weights.safetensors").is_file());
 
+    // views the run never saw, under `eval`: the model before training (OUT/init) against the trained one
+    let clips = held_out_clips(&dir.join("dense"), 24);
+    assert_eq!(clips.len(), 11);
+    let init = cfg.out.join("init");
+    let psnr = eval_target_psnr(&cfg, &[init.as_path(), summary.model_dir.as_path()], &clips, &dir.join("eval"));
+    let (before, after) = (psnr[0], psnr[1]);
+    eprintln!("held-out target PSNR (eval, {} clips): {before:.2} -> {after:.2} dB; context {p0:.2} -> {p1:.2} dB", clips.len());
+    assert!(after > before + HELD_OUT_GAIN_DB, "held-out target PSNR {before:.2} -> {after:.2} dB (needs +{HELD_OUT_GAIN_DB} dB)");
+
     // the result is a model folder `reconstruct` takes unchanged
     let rec = Command::new(BIN)
         .args(["reconstruct", data.join("frame_00000.png").to_str().unwrap(), data.join("frame_00004.png").to_str().unwrap()])
@@ -71,6 +129,42 @@ fn the_loss_falls_and_the_context_views_render_better() {
     assert!(rec.status.success(), "{}", String::from_utf8_lossy(&rec.stderr));
     let g = splat_wgpu::ply::read_ply(&dir.join("rec/gaussians.ply")).unwrap();
     assert!(g.len() > 1000);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn with_the_curriculum_on_the_logged_intervals_follow_the_hand_derived_schedule() {
+    // the hand fixture's 8-frame overlap matrix (tests/common/schedule_fixture.rs) planted as the walk's cached
+    // scores: the run's scheduler reads them like DINOv2's, and the logged intervals can be checked against values
+    // worked out by hand; the paper's schedule otherwise (τ 1 -> 0.75, g_max 15, replay at p = 0.5 from T/2)
+    let dir = temp("curriculum");
+    let data = scene(&dir, fx::FRAMES);
+    let mut cfg = config(&dir.join("out"), &data, fx::STEPS);
+    cfg.schedule = ViewpointSchedule { g_max: 15, ..Default::default() };
+    assert!(cfg.schedule.curriculum && cfg.schedule.replay);
+    let walk = load_dataset(&cfg.data).unwrap().remove(0);
+    // the feature model `prepare` loads (DINOv2-S, or the DA3 stand-in without its weights): the cache is keyed on it
+    let features = load_overlap_model(cfg.overlap_model.as_deref(), Some(cfg.model.as_str()), &cfg.device).unwrap();
+    let cached = fx::plant_cache(&walk, &features, &cfg.out.join("overlap"), &fx::overlap());
+    let planted = std::fs::read(&cached).unwrap();
+    let (scenes, oracle) = prepare(&cfg).unwrap();
+    run(&cfg, &scenes, oracle.as_ref()).unwrap();
+    // the planted file is the only one and unchanged: `prepare` looked it up and took it (a cache under another
+    // key would sit beside it, an unusable one would have been recomputed and rewritten)
+    let files: Vec<PathBuf> = std::fs::read_dir(cfg.out.join("overlap")).unwrap().flatten().map(|e| e.path()).collect();
+    assert_eq!(files, vec![cached.clone()]);
+    assert!(std::fs::read(&cached).unwrap() == planted, "the planted scores were rewritten");
+
+    let log = read_log(&cfg.out);
+    assert_eq!(log.len(), fx::STEPS);
+    for r in &log {
+        assert!((r.threshold - fx::TAU[r.step]).abs() < 1e-12, "step {}: τ {} (by hand {})", r.step, r.threshold, fx::TAU[r.step]);
+        fx::check_step(r.step, &r.interval_source, r.interval);
+        assert_eq!(r.targets, usize::from(r.interval >= 2), "step {}: a target inside every clip wider than 1", r.step);
+    }
+    // the first half, where replay may not come, is the curriculum by hand in full
+    let first: Vec<usize> = log[..fx::FIRST_REPLAY_STEP].iter().map(|r| r.interval).collect();
+    assert_eq!(first, fx::INTERVAL[..fx::FIRST_REPLAY_STEP], "{log:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 pub mod cli;
+pub mod schedule_fixture;
 pub mod train;
 
 use anyhow::{ensure, Context, Result};

@@ -12,6 +12,9 @@ use super::ops::{gelu_erf, linear, LayerNorm, Linear};
 use crate::config::FfnKind;
 use crate::geometry::pose_encoding::{extri_intri_to_pose_encoding, pose_encoding_to_extri_intri};
 
+/// One view's camera: world-to-camera [R | t] (OpenCV axes) and the intrinsics K, in pixels.
+pub type Camera = (Matrix3x4<f64>, Matrix3<f64>);
+
 /// Length of the pose encoding [t(3), q_xyzw(4), fov_h, fov_w].
 pub const POSE_ENC_DIM: usize = 9;
 /// LayerNorm eps of every CameraEnc norm (PyTorch default).

@@ -24,7 +24,7 @@ use crate::geometry::umeyama::gs_pose_scale;
 const CAM_ENC_HEADS: usize = 16;
 const CAM_ENC_DEPTH: usize = 4;
 
-pub type Camera = (Matrix3x4<f64>, Matrix3<f64>);
+pub use super::camera::Camera;
 
 #[derive(Debug, Clone)]
 pub struct NetOptions {

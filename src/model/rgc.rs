@@ -19,7 +19,7 @@ use super::camera::decode_pose_encoding_tensor;
 use super::dpt::GsDptOutput;
 use super::gs_adapter::{sh_mask, GaussianAdapterConfig, Gaussians};
 use super::lifting::{camera_tensors, lift, pixel_footprint, upsample_rays};
-use super::net::Camera;
+use super::camera::Camera;
 use crate::config::RgcConfig;
 use crate::geometry::rotation::mat_to_quat;
 

@@ -54,4 +54,6 @@ scripts/fetch_readback_tools.sh
 cargo test --workspace "$@"
 
 echo "scripts/test.sh: generic-path pass (NODRIFT3R_GENERIC_OPS=1)" >&2
-NODRIFT3R_GENERIC_OPS=1 cargo test "$@" --test rgc_gradients --test render_op --test finetune --test eval --test parity
+NODRIFT3R_GENERIC_OPS=1 cargo test "$@" --test rgc_gradients --test render_op --test eval --test parity
+# of finetune's tests, the short run killed twice and resumed, checked against an uninterrupted process
+NODRIFT3R_GENERIC_OPS=1 cargo test "$@" --test finetune -- resumes_into_the_same_loss_sequence

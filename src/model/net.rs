@@ -5,7 +5,6 @@
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Tensor};
 use candle_nn::VarBuilder;
-use nalgebra::{Matrix3, Matrix3x4};
 use rand::{rngs::StdRng, SeedableRng};
 
 use super::backbone::Backbone;

@@ -8,6 +8,7 @@
 //! - `geometry`   — poses, quaternions, the ray->pose solver, depth->points
 //! - `export`     — npz / cameras.json / ply writers
 //! - `prediction_source` — where a prediction comes from: the network or a replay of the ground truth
+//! - `stream`     — long sequences in overlapping chunks: alignment, loop closure, merged outputs
 //! - `view`       — the local web viewer (`nodrift3r view`)
 //! - `hugepages`  — the binary's allocator (large blocks on transparent huge pages)
 pub mod atomic_file;
@@ -32,4 +33,5 @@ pub mod train;
 pub mod data;
 pub mod eval;
 pub mod view;
+pub mod stream;
 pub mod readers;

@@ -59,11 +59,6 @@ impl ViewPredictor for Engine {
     }
 }
 
-/// The identity similarity (the truth's own frame).
-pub fn identity_sim3() -> Sim3 {
-    Sim3 { rotation: Matrix3::identity(), translation: Vector3::zeros(), scale: 1.0 }
-}
-
 /// The ground truth behind the network's interface: the scene's Gaussians and each requested frame's true camera.
 ///
 /// - `frame`: the world frame the prediction is reported in. A point x of the truth is `s·R·x + t` there; a camera
@@ -90,7 +85,7 @@ pub struct GroundTruthReplay {
 impl GroundTruthReplay {
     /// The truth itself: identity frame, no rotation errors, depth from the CPU rasterizer in f32.
     pub fn new(gaussians: splat_wgpu::Gaussians) -> Self {
-        Self { gaussians, frame: identity_sim3(), rotation_errors: BTreeMap::new(), backend: RasterBackend::CpuF32 }
+        Self { gaussians, frame: Sim3::identity(), rotation_errors: BTreeMap::new(), backend: RasterBackend::CpuF32 }
     }
 
     /// Reports everything in the similarity frame `frame` of the truth.
@@ -106,7 +101,7 @@ impl GroundTruthReplay {
     }
 
     fn frame_is_identity(&self) -> bool {
-        self.frame == identity_sim3()
+        self.frame == Sim3::identity()
     }
 
     /// The camera (w2c) this replay predicts for `frame`.

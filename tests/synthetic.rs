@@ -23,7 +23,7 @@ fn spec(path: CameraPath, seed: u64) -> SyntheticSpec {
 fn every_layout_reads_back_as_the_generated_cameras() {
     let root = std::env::temp_dir().join(format!("nodrift3r-synth-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
-    for path in [CameraPath::Forward, CameraPath::Orbit, CameraPath::Drift] {
+    for path in [CameraPath::Forward, CameraPath::Orbit, CameraPath::Drift, CameraPath::Loop] {
         for (layout, name) in [(Layout::CamerasJson, "cameras"), (Layout::Transforms, "transforms"), (Layout::Colmap, "colmap")] {
             let dir = root.join(format!("{path:?}-{name}"));
             let truth = generate_as(&spec(path, 4), &dir, layout).unwrap();

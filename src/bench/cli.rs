@@ -47,6 +47,36 @@ pub struct BenchArgs {
     /// `scripts/bench_ops_reference.py` times the same shapes in torch.
     #[arg(long)]
     ops: bool,
+    /// Instead of timing: stitching measured against exact truth. A scene `nodrift3r synthesize` wrote is replayed
+    /// in chunks behind the network's interface (each chunk in a random similarity frame, with the faults below),
+    /// stitched with and without loop closure and as one pass; prints ATE, RPE and AUC@30 of each and writes a
+    /// top-down trajectory plot.
+    #[arg(long, value_name = "SCENE")]
+    stream: Option<PathBuf>,
+    /// --stream: camera rotation noise (standard deviation, degrees).
+    #[arg(long, default_value_t = 0.0)]
+    noise_deg: f64,
+    /// --stream: camera centre noise (standard deviation per axis, scene units).
+    #[arg(long, default_value_t = 0.0)]
+    noise_trans: f64,
+    /// --stream: a bend inside every chunk that grows by this many degrees per frame (drift once chained).
+    #[arg(long, default_value_t = 0.0)]
+    drift_deg: f64,
+    /// --stream: frames per chunk.
+    #[arg(long, default_value_t = 120)]
+    chunk: usize,
+    /// --stream: frames neighbouring chunks share.
+    #[arg(long, default_value_t = 60)]
+    overlap: usize,
+    /// --stream: skip the loop-closed run.
+    #[arg(long)]
+    no_loop_closure: bool,
+    /// --stream: seeds the chunks' random frames and the noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// --stream: write the figures as JSON here (and the plot beside it as FILE.png).
+    #[arg(short, long)]
+    output: Option<PathBuf>,
 }
 
 /// Runs `nodrift3r bench`.
@@ -57,6 +87,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let device: ComputeDevice = args.device.parse()?;
     set_precision(&args.dtype, device)?;
     anyhow::ensure!(!args.tf32 || device != ComputeDevice::Cpu, "--tf32 is for a CUDA device");
+    if let Some(scene) = &args.stream {
+        return bench_stream_cli(&args, scene);
+    }
     if let Some(dir) = &args.write_model {
         let n = super::write_random_model(&args.preset, dir, 0)?;
         eprintln!("wrote {} with {n} random parameters", args.preset);
@@ -86,4 +119,59 @@ pub fn run(args: BenchArgs) -> Result<()> {
         println!("{}", super::format_row(&args.preset, &row));
     }
     Ok(())
+}
+
+/// `bench --stream SCENE`.
+fn bench_stream_cli(args: &BenchArgs, scene: &std::path::Path) -> Result<()> {
+    use crate::stream::bench::{bench_stream, StreamBenchOptions};
+    use crate::stream::source::{ReplayChunks, ReplayFaults};
+    anyhow::ensure!(
+        scene.join("depth.safetensors").is_file(),
+        "{} is not a scene `nodrift3r synthesize` wrote (no depth.safetensors): the replay needs the synthetic room's exact depth",
+        scene.display()
+    );
+    let frames = crate::data::dataset::load_dataset(&[scene.to_path_buf()])?.remove(0).frames;
+    let faults = ReplayFaults { noise_deg: args.noise_deg, noise_trans: args.noise_trans, drift_deg: args.drift_deg };
+    let plot = match &args.output {
+        Some(o) => o.with_extension("png"),
+        None => PathBuf::from("trajectory.png"),
+    };
+    let opts = StreamBenchOptions {
+        faults,
+        shape: crate::stream::plan::ChunkShape { chunk: args.chunk, overlap: args.overlap },
+        seed: args.seed,
+        single_pass_max: 100_000,
+        loop_closure: !args.no_loop_closure,
+        plot: plot.clone(),
+    };
+    opts.shape.validate()?;
+    let descriptors = match opts.loop_closure {
+        true => Some(crate::stream::descriptors::Dinov2Descriptors {
+            model: crate::model::dinov2::Dinov2::from_hf(&crate::model::dinov2::resolve_dinov2(None)?, &candle_core::Device::Cpu)?,
+            kind: crate::stream::retrieval::Descriptor::default(),
+        }),
+        false => None,
+    };
+    let replay = ReplayChunks { frames, faults, seed: args.seed };
+    let work = tempdir_for(scene)?;
+    let result = bench_stream(&replay, &work, &opts, descriptors.as_ref().map(|d| d as &dyn crate::stream::descriptors::FrameDescriptors));
+    let _ = std::fs::remove_dir_all(&work);
+    let b = result?;
+    print!("{}", b.table());
+    eprintln!("wrote {}", plot.display());
+    if let Some(o) = &args.output {
+        let bytes = serde_json::to_vec_pretty(&b.to_json())?;
+        crate::atomic_file::write_atomically(o, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
+        println!("{}", o.display());
+    }
+    Ok(())
+}
+
+/// A fresh work folder for the replayed chunks (removed afterwards).
+fn tempdir_for(scene: &std::path::Path) -> Result<PathBuf> {
+    let name = scene.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let dir = std::env::temp_dir().join(format!("nodrift3r-bench-stream-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
 }

@@ -26,6 +26,9 @@ pub enum CameraPath {
     Orbit,
     /// a random smooth wander (sum of low-frequency sines)
     Drift,
+    /// a closed figure-eight whose lobes touch at the room's centre: it returns to its start and passes the centre
+    /// stretch twice, heading and looking the same way, so long sequences have loops to find
+    Loop,
 }
 
 impl std::str::FromStr for CameraPath {
@@ -35,7 +38,8 @@ impl std::str::FromStr for CameraPath {
             "forward" => Self::Forward,
             "orbit" => Self::Orbit,
             "drift" => Self::Drift,
-            _ => anyhow::bail!("unknown camera path `{s}` (forward | orbit | drift)"),
+            "loop" => Self::Loop,
+            _ => anyhow::bail!("unknown camera path `{s}` (forward | orbit | drift | loop)"),
         })
     }
 }
@@ -119,7 +123,44 @@ pub fn path_pose(path: CameraPath, i: usize, n: usize, rng_phases: &[f64; 6]) ->
             let look = Vector3::new(0.8 * (2.5 * t + p[3]).sin(), 0.2 * (2.0 * t + p[4]).sin(), 3.0 + 0.5 * (t + p[5]).sin());
             look_at(eye, look)
         }
+        CameraPath::Loop => loop_pose(i, n),
     }
+}
+
+/// The loop path's plan-view curve at angle `th` (x, z), the eye height y, and its yaw: see the module notes.
+fn loop_place(th: f64) -> Vector3<f64> {
+    let (s, c) = th.sin_cos();
+    Vector3::new(1.2 * s * s * s, -0.15 - 0.05 * c, 0.7 + 1.2 * (2.0 * th).sin() + 0.35 * s)
+}
+
+/// Segments of the arc-length table that spaces the frames evenly.
+const LOOP_ARC_SEGMENTS: usize = 2048;
+
+/// The loop path (frame i of n at t = i/n of the arc length, so it closes: frame n would be frame 0). Plan view (x
+/// right, z towards the back wall): `x = 1.2 sin³θ`, `z = 0.7 + 1.2 sin 2θ + 0.35 sin θ`, a figure-eight whose lobes
+/// touch tangentially at the centre, so both passes through the centre (t = 1/4, 3/4) head along +z side by side,
+/// about 10 cm apart, for a tenth of the path each; `0.35 sin θ` keeps the lobes from mirroring each other (the side
+/// walls carry the same texture). The gaze depends on the position only (yaw 25° × x/1.2, 5° down), so a revisited
+/// place is seen the same way and no frame faces the room's open front.
+pub fn loop_pose(i: usize, n: usize) -> Matrix4<f64> {
+    let t = if n > 0 { (i % n) as f64 / n as f64 } else { 0.0 };
+    // start at the right lobe's outer point (th = pi/2); invert the arc length, tabulated as chords
+    let th0 = std::f64::consts::FRAC_PI_2;
+    let step = std::f64::consts::TAU / LOOP_ARC_SEGMENTS as f64;
+    let mut arc = Vec::with_capacity(LOOP_ARC_SEGMENTS + 1);
+    arc.push(0.0);
+    let mut prev = loop_place(th0);
+    for k in 1..=LOOP_ARC_SEGMENTS {
+        let p = loop_place(th0 + k as f64 * step);
+        arc.push(arc[k - 1] + ((p.x - prev.x).powi(2) + (p.z - prev.z).powi(2)).sqrt());
+        prev = p;
+    }
+    let s = t * arc[LOOP_ARC_SEGMENTS];
+    let k = arc.partition_point(|&a| a <= s).clamp(1, LOOP_ARC_SEGMENTS);
+    let th = th0 + step * ((k - 1) as f64 + (s - arc[k - 1]) / (arc[k] - arc[k - 1]));
+    let eye = loop_place(th);
+    let (yaw, pitch) = ((25f64 * eye.x / 1.2).to_radians(), 5f64.to_radians());
+    look_at(eye, eye + Vector3::new(yaw.sin() * pitch.cos(), pitch.sin(), yaw.cos() * pitch.cos()))
 }
 
 /// On-disk layout of a generated scene (`cameras.json` is always written: it is the ground truth `eval` reads).
@@ -250,6 +291,34 @@ pub fn generate_as(spec: &SyntheticSpec, out: &Path, layout: Layout) -> Result<C
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// synthetic.rs's room: x in [-2, 2], y in [-1.5, 1] (floor y = 1), z in [-2, 4]; the front (z = -2) is open
+    const ROOM_MIN: [f64; 3] = [-2.0, -1.5, -2.0];
+    const ROOM_MAX: [f64; 3] = [2.0, 1.0, 4.0];
+
+    #[test]
+    fn the_loop_path_closes_stays_in_the_room_and_revisits_its_centre() {
+        let n = 1000;
+        let poses: Vec<Matrix4<f64>> = (0..=n).map(|i| path_pose(CameraPath::Loop, i, n, &[0.0; 6])).collect();
+        let eye = |m: &Matrix4<f64>| -(m.fixed_view::<3, 3>(0, 0).transpose() * m.fixed_view::<3, 1>(0, 3));
+        let fwd = |m: &Matrix4<f64>| Vector3::new(m[(2, 0)], m[(2, 1)], m[(2, 2)]);
+        // closed, at constant speed: frame n is frame 0, every step within 2 % of the mean
+        assert!((poses[n] - poses[0]).norm() < 1e-12);
+        let steps: Vec<f64> = poses.windows(2).map(|w| (eye(&w[1]) - eye(&w[0])).norm()).collect();
+        let mean = steps.iter().sum::<f64>() / n as f64;
+        assert!(steps.iter().all(|s| (s / mean - 1.0).abs() < 0.02));
+        // inside the room, 0.75 from every face, and every pixel of a 90 degree camera on a textured surface
+        for m in &poses[..n] {
+            let e = eye(m);
+            for k in 0..3 {
+                assert!(e[k] - ROOM_MIN[k] > 0.75 && ROOM_MAX[k] - e[k] > 0.75);
+            }
+            assert!(exact_depth(m, 12.0, 12.0, 12.0, 12.0, 24, 24).iter().all(|&d| d > 0.0));
+        }
+        // the mid-way revisit: frames near n/4 and 3n/4 within 15 cm, looking the same way within 20 degrees
+        let (i, j) = (n / 4, 3 * n / 4);
+        assert!((eye(&poses[i]) - eye(&poses[j])).norm() < 0.15 && fwd(&poses[i]).dot(&fwd(&poses[j])) > 20f64.to_radians().cos());
+    }
 
     #[test]
     fn the_rendered_room_lies_on_the_exact_box() {

@@ -52,6 +52,21 @@ impl ExportFormat {
     pub fn needs_gaussians(self) -> bool {
         matches!(self, Self::Gaussians | Self::Spz | Self::Splat)
     }
+
+    /// The name `--export` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Npz => "npz",
+            Self::Cameras => "cameras",
+            Self::Points => "points",
+            Self::Gaussians => "gs_ply",
+            Self::Glb => "glb",
+            Self::Spz => "spz",
+            Self::Splat => "splat",
+            Self::Colmap => "colmap",
+            Self::Transforms => "transforms",
+        }
+    }
 }
 
 impl std::str::FromStr for ExportFormat {

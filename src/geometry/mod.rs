@@ -9,6 +9,7 @@
 //! - [`pose_encoding`]: the 9-value camera encoding (CameraDec decode, CameraEnc input).
 //! - [`extrinsics`]: `_normalize_extrinsics` and depth → world points.
 //! - [`ray_pose`] + [`sampler`]: the ray-map → camera RANSAC solver and its random sources.
+//! - [`sim3`]: the similarity group (compose, inverse, a 7-vector chart) that alignment and stitching use.
 //! - [`umeyama`] (+ [`numpy_rng`]): Sim(3) pose alignment and the API's input-pose post-processing.
 //! - [`sh_rotation`]: SH rotation matrices for degree <= 2 (e3nn conventions).
 //! - [`quantile`]: the linear-interpolation quantile (numpy / torch), also as indices for tensor gathers.
@@ -22,6 +23,7 @@ pub mod ray_pose;
 pub mod rotation;
 pub mod sampler;
 pub mod sh_rotation;
+pub mod sim3;
 pub mod torch_sort;
 pub mod umeyama;
 

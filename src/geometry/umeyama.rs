@@ -7,25 +7,7 @@ use super::rotation::{affine_inverse, to_homogeneous, top_3x4};
 use anyhow::{bail, ensure, Result};
 use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3};
 
-/// y ≈ scale · rotation · x + translation.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Sim3 {
-    pub rotation: Matrix3<f64>,
-    pub translation: Vector3<f64>,
-    pub scale: f64,
-}
-
-impl Sim3 {
-    /// Maps a camera-to-world pose: [r·R | r·(s·t) + t_a] (evo's scale-then-transform).
-    pub fn apply_to_c2w(&self, pose: &Matrix4<f64>) -> Matrix4<f64> {
-        let mut out = *pose;
-        let r = self.rotation * pose.fixed_view::<3, 3>(0, 0);
-        let t = self.rotation * (pose.fixed_view::<3, 1>(0, 3) * self.scale) + self.translation;
-        out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-        out.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-        out
-    }
-}
+pub use super::sim3::Sim3;
 
 /// evo `umeyama_alignment(x, y, with_scale=True)`: the Sim(3) taking points `x` onto `y`.
 /// Fails like evo when the covariance has rank < 2.

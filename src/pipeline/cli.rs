@@ -9,6 +9,7 @@ use crate::cli::{set_precision, set_threads};
 use crate::device::ComputeDevice;
 use crate::export::{self, ExportFormat};
 use crate::inputs::{self, video::Sampling, InputOptions};
+use crate::stream::{self, plan::ChunkShape, retrieval::Descriptor, StreamRequest};
 use crate::weights::DEFAULT_MODEL;
 
 #[derive(Args)]
@@ -39,8 +40,9 @@ pub struct ReconstructArgs {
     /// Comma list of what to write (npz: results.npz, cameras: cameras.json, points: points.ply, gs_ply:
     /// gaussians.ply, glb: scene.glb, spz: gaussians.spz, splat: gaussians.splat, colmap: OUT/colmap with images +
     /// sparse/0 binary model, transforms: OUT/transforms with images + nerfstudio transforms.json + sparse_pc.ply).
-    #[arg(long, default_value = "npz,cameras,points")]
-    export: String,
+    /// (default: npz,cameras,points; a streamed run: cameras,points)
+    #[arg(long)]
+    export: Option<String>,
     /// With `--export colmap`, also write the model as text (cameras.txt, images.txt, points3D.txt).
     #[arg(long)]
     colmap_text: bool,
@@ -53,10 +55,28 @@ pub struct ReconstructArgs {
     /// Video input: frames per second of video time to take.
     #[arg(long, conflicts_with = "max_frames")]
     fps: Option<f64>,
-    /// Video input: take at most N frames, evenly spaced over the whole video (default: 32; all frames of a
-    /// shorter video).
+    /// Video input: take at most N frames, evenly spaced over the whole video (default: 32, or every frame with
+    /// --chunk; 0: every frame).
     #[arg(long)]
     max_frames: Option<usize>,
+    /// Stream the sequence in chunks of N frames, each one forward pass, aligned on the frames neighbours share
+    /// and loop-closed (default 120; a run with more frames than this streams by itself). The chunks' outputs go to
+    /// OUT/stream/, and rerunning the same command resumes from the finished ones.
+    #[arg(long)]
+    chunk: Option<usize>,
+    /// Frames that neighbouring chunks share (default 60).
+    #[arg(long)]
+    overlap: Option<usize>,
+    /// Streaming: no loop closure (chained neighbour alignments only).
+    #[arg(long)]
+    no_loop_closure: bool,
+    /// Streaming: the loop-retrieval descriptor from DINOv2-S, gem (GeM, p = 3, over the patch tokens; gem:P for
+    /// another power) or cls (the CLS token).
+    #[arg(long, default_value = "gem")]
+    loop_descriptor: String,
+    /// Streaming: at most this many points in points.ply (voxel-downsampled; the voxel grows to fit).
+    #[arg(long, default_value_t = 2_000_000)]
+    max_points: usize,
     /// CPU threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -77,7 +97,10 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     set_threads(args.threads)?;
     let device: ComputeDevice = args.device.parse()?;
     set_precision(&args.dtype, device)?;
-    let formats = export::parse_formats(&args.export)?;
+    let shape = ChunkShape { chunk: args.chunk.unwrap_or(ChunkShape::default().chunk), overlap: args.overlap.unwrap_or(ChunkShape::default().overlap) };
+    shape.validate()?;
+    let descriptor: Descriptor = args.loop_descriptor.parse()?;
+    let formats = export::parse_formats(args.export.as_deref().unwrap_or("npz,cameras,points"))?;
     anyhow::ensure!(!args.colmap_text || formats.contains(&ExportFormat::Colmap), "--colmap-text needs `colmap` in --export");
     let options = ReconstructOptions {
         process_res: args.process_res,
@@ -93,7 +116,10 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     }
     let sampling = match (args.fps, args.max_frames) {
         (Some(f), _) => Sampling::Fps(f),
+        (None, Some(0)) => Sampling::MaxFrames(usize::MAX),
         (None, Some(n)) => Sampling::MaxFrames(n),
+        // asked to stream: the whole video
+        (None, None) if args.chunk.is_some() => Sampling::MaxFrames(usize::MAX),
         (None, None) => Sampling::default(),
     };
     let input_options = InputOptions { sampling, use_known_cameras: args.use_known_cameras };
@@ -109,6 +135,24 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         infer_gs: options.infer_gs || (formats.contains(&ExportFormat::Npz) && engine.model.main_net().config().rgc.is_some()),
         ..options
     };
+    if views.paths.len() > shape.chunk {
+        anyhow::ensure!(
+            conditioning.is_none() && !args.use_known_cameras,
+            "known cameras condition single-pass runs only: {} frames stream in chunks of {}",
+            views.paths.len(),
+            shape.chunk
+        );
+        let formats = if args.export.is_none() { vec![ExportFormat::Cameras, ExportFormat::Points] } else { formats };
+        let options = ReconstructOptions { infer_gs: formats.contains(&ExportFormat::Gaussians), ..options };
+        let request = StreamRequest { shape, loop_closure: !args.no_loop_closure, descriptor, max_points: args.max_points };
+        let inputs = stream::describe_inputs(&args.inputs, &format!("{sampling:?}"));
+        let (result, written) = stream::reconstruct_streamed(&engine, &views.paths, &views.names, &options, &request, &formats, inputs, &args.output)?;
+        eprintln!("{}", stream::summary(&result));
+        for w in written {
+            println!("{}", w.display());
+        }
+        return Ok(());
+    }
     let known = conditioning.as_ref().or(views.cameras.as_ref());
     let run = engine.reconstruct_views(&views.paths, &views.names, known, &options)?;
     std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;

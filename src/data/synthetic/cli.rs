@@ -16,7 +16,7 @@ pub struct SynthesizeArgs {
     /// WIDTHxHEIGHT
     #[arg(long, default_value = "224x224")]
     size: String,
-    /// forward | orbit | drift
+    /// forward | orbit | drift | loop
     #[arg(long, default_value = "forward")]
     path: String,
     /// Horizontal field of view in degrees.

@@ -259,3 +259,38 @@ fn is_true_revisit(a: &Frame, b: &Frame) -> bool {
     let gaze = |f: &Frame| nalgebra::Vector3::new(f.w2c[(2, 0)], f.w2c[(2, 1)], f.w2c[(2, 2)]);
     (centre(a) - centre(b)).norm() < 0.3 && gaze(a).dot(&gaze(b)) > 30f64.to_radians().cos()
 }
+
+/// A model with Gaussians streams them: every frame's from the chunk that owns it, merged into one gaussians.ply
+/// (read back by splat-wgpu's reader) and its spz / splat twins; the point cloud keeps to --max-points.
+#[test]
+fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
+    let dir = temp_dir("stream-gs");
+    let frames = scene(&dir, 30, CameraPath::Forward);
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    for f in &frames {
+        std::fs::copy(&f.image, images.join(f.image.file_name().unwrap())).unwrap();
+    }
+    let out = dir.join("out");
+    let mut c = bin();
+    c.arg("reconstruct").arg(&images).arg("--model").arg(tiny_model()).arg("-o").arg(&out);
+    c.args(["--process-res", "42", "--threads", "2", "--chunk", "12", "--overlap", "4", "--no-loop-closure"]);
+    c.args(["--export", "cameras,points,gs_ply,spz,splat", "--max-points", "300"]);
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let g = splat_wgpu::ply::read_ply(&out.join("gaussians.ply")).unwrap();
+    // 42x28 processed frames (48x36 at --process-res 42), 30 of them; each keeps its pixels inside the border trim
+    // (int(8/256 · side): one column each side, no row) up to its 0.9 depth quantile: about 0.9 · 40 · 28 = 1008 per
+    // frame, at most 1120
+    let per_frame = g.len() as f64 / 30.0;
+    assert!((900.0..=1120.0).contains(&per_frame), "{per_frame} Gaussians per frame");
+    assert!(g.means.iter().flatten().all(|v| v.is_finite()));
+    for name in ["gaussians.spz", "gaussians.splat"] {
+        assert!(std::fs::metadata(out.join(name)).unwrap().len() > 0, "{name}");
+    }
+    let ply = std::fs::read(out.join("points.ply")).unwrap();
+    let header = String::from_utf8_lossy(&ply[..200]).to_string();
+    let count: usize = header.split("element vertex ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap();
+    assert!((1..=300).contains(&count), "{count} points");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -143,7 +143,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
             shape.chunk
         );
         let formats = if args.export.is_none() { vec![ExportFormat::Cameras, ExportFormat::Points] } else { formats };
-        let options = ReconstructOptions { infer_gs: formats.contains(&ExportFormat::Gaussians), ..options };
+        let options = ReconstructOptions { infer_gs: formats.iter().any(|f| f.needs_gaussians()), ..options };
         let request = StreamRequest { shape, loop_closure: !args.no_loop_closure, descriptor, max_points: args.max_points };
         let inputs = stream::describe_inputs(&args.inputs, &format!("{sampling:?}"));
         let (result, written) = stream::reconstruct_streamed(&engine, &views.paths, &views.names, &options, &request, &formats, inputs, &args.output)?;

@@ -52,13 +52,13 @@ pub struct StreamRequest {
 pub fn stream_outputs(formats: &[ExportFormat], max_points: usize) -> Result<StreamOutputs> {
     let unsupported: Vec<&str> = formats
         .iter()
-        .filter(|f| !matches!(f, ExportFormat::Cameras | ExportFormat::Points | ExportFormat::Gaussians))
+        .filter(|f| !matches!(f, ExportFormat::Cameras | ExportFormat::Points | ExportFormat::Gaussians | ExportFormat::Spz | ExportFormat::Splat))
         .map(|f| f.name())
         .collect();
     if !unsupported.is_empty() {
         bail!(
-            "a streamed run writes cameras, points and gs_ply for the whole sequence; drop {} from --export (single-pass runs, \
-             up to --chunk frames, write every format)",
+            "a streamed run writes cameras, points, gs_ply, spz and splat for the whole sequence; drop {} from --export \
+             (single-pass runs, up to --chunk frames, write every format)",
             unsupported.join(", ")
         );
     }
@@ -66,6 +66,8 @@ pub fn stream_outputs(formats: &[ExportFormat], max_points: usize) -> Result<Str
         cameras: formats.contains(&ExportFormat::Cameras),
         points: formats.contains(&ExportFormat::Points),
         gaussians: formats.contains(&ExportFormat::Gaussians),
+        spz: formats.contains(&ExportFormat::Spz),
+        splat: formats.contains(&ExportFormat::Splat),
         max_points,
     })
 }

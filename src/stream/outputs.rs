@@ -25,6 +25,10 @@ pub struct StreamOutputs {
     pub cameras: bool,
     pub points: bool,
     pub gaussians: bool,
+    /// `gaussians.spz` / `gaussians.splat`, compressed from the merged Gaussians once all are written (these two
+    /// formats are column-ordered, so they hold every Gaussian in memory at the end)
+    pub spz: bool,
+    pub splat: bool,
     pub max_points: usize,
 }
 
@@ -128,10 +132,10 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
         write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
         written.push(p);
     }
-    if what.points || what.gaussians {
+    if what.points || what.gaussians || what.spz || what.splat {
         let transforms = result.transforms();
         let mut cloud = None;
-        let mut writer = if what.gaussians { Some(GaussianPlyWriter::create(&out.join("gaussians.ply"))?) } else { None };
+        let mut writer = if what.gaussians || what.spz || what.splat { Some(GaussianPlyWriter::create(&out.join("gaussians.ply"))?) } else { None };
         for (c, r) in result.chunks.iter().enumerate() {
             let pred = store.load(&format!("chunk_{c:04}"), r.clone().map(|f| names[f].clone()).collect())?;
             let frames = owned(result, c);
@@ -150,7 +154,26 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
             written.push(p);
         }
         if let Some(w) = writer {
-            written.push(w.finish()?);
+            let ply = w.finish()?;
+            if what.spz || what.splat {
+                let g = splat_wgpu::ply::read_ply(&ply)?;
+                for (on, name, bytes) in [
+                    (what.spz, "gaussians.spz", what.spz.then(|| crate::export::spz::to_spz_bytes(&g)).transpose()?),
+                    (what.splat, "gaussians.splat", what.splat.then(|| crate::export::splat::to_splat_bytes(&g)).transpose()?),
+                ] {
+                    if let (true, Some(bytes)) = (on, bytes) {
+                        let p = out.join(name);
+                        write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
+                        written.push(p);
+                    }
+                }
+            }
+            if what.gaussians {
+                written.push(ply);
+            } else {
+                // only the compressed formats were asked for
+                std::fs::remove_file(&ply).with_context(|| format!("cannot remove {}", ply.display()))?;
+            }
         }
     }
     let summary = summary_json(result);

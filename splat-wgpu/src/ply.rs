@@ -308,41 +308,50 @@ pub fn read_ply(path: &Path) -> Result<Gaussians> {
     parse_ply(&bytes, &path.display().to_string())
 }
 
-/// Encodes Gaussians in the INRIA layout (binary little-endian floats, log scales, logit opacities,
-/// normalised wxyz quaternions, channel-major `f_rest`).
-pub fn to_ply_bytes(g: &Gaussians) -> Result<Vec<u8>> {
-    g.validate()?;
-    let k = g.num_sh();
+/// The header of an INRIA-layout `.ply` of `count` Gaussians of SH degree `sh_degree` ([`to_ply_bytes`]'s;
+/// writers that stream their records use it too).
+pub fn ply_header(count: usize, sh_degree: u32, comment: &str) -> String {
+    let k = crate::types::sh_coeffs(sh_degree);
     let mut head = String::from("ply\nformat binary_little_endian 1.0\n");
-    head += &format!("comment Exported by splat-wgpu\ncomment SH degree: {}\nelement vertex {}\n", g.sh_degree, g.len());
+    head += &format!("comment {comment}\ncomment SH degree: {sh_degree}\nelement vertex {count}\n");
     let mut names: Vec<String> = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"].iter().map(|s| s.to_string()).collect();
     names.extend((0..3 * (k - 1)).map(|j| format!("f_rest_{j}")));
     names.extend(["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"].iter().map(|s| s.to_string()));
     for n in &names {
         head += &format!("property float {n}\n");
     }
-    head += "end_header\n";
-    let mut out = head.into_bytes();
-    out.reserve(g.len() * names.len() * 4);
+    head + "end_header\n"
+}
+
+/// Appends one Gaussian's record (linear scales, opacity in (0, 1), wxyz rotation, SH coefficient-major [k][rgb])
+/// in the INRIA encoding: log scales, logit opacity, normalised quaternion, `f_rest` channel-major.
+pub fn encode_record(out: &mut Vec<u8>, mean: [f32; 3], scales: [f32; 3], quat_wxyz: [f32; 4], opacity: f32, sh: &[[f32; 3]]) {
+    let mut v: Vec<f32> = Vec::with_capacity(14 + 3 * sh.len());
+    v.extend_from_slice(&mean);
+    v.extend_from_slice(&[0.0; 3]);
+    v.extend_from_slice(&sh[0]);
+    for c in 0..3 {
+        v.extend(sh[1..].iter().map(|coef| coef[c]));
+    }
+    let o = (opacity as f64).clamp(1e-7, 1.0 - 1e-7);
+    v.push((o / (1.0 - o)).ln() as f32);
+    v.extend(scales.map(|s| s.max(1e-30).ln()));
+    let n = (quat_wxyz.iter().map(|x| x * x).sum::<f32>()).sqrt();
+    v.extend(if n > 0.0 { quat_wxyz.map(|x| x / n) } else { [1.0, 0.0, 0.0, 0.0] });
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+}
+
+/// Encodes Gaussians in the INRIA layout (binary little-endian floats, log scales, logit opacities,
+/// normalised wxyz quaternions, channel-major `f_rest`).
+pub fn to_ply_bytes(g: &Gaussians) -> Result<Vec<u8>> {
+    g.validate()?;
+    let k = g.num_sh();
+    let mut out = ply_header(g.len(), g.sh_degree, "Exported by splat-wgpu").into_bytes();
+    out.reserve(g.len() * (14 + 3 * k) * 4);
     for i in 0..g.len() {
-        let mut v: Vec<f32> = Vec::with_capacity(names.len());
-        v.extend_from_slice(&g.means[i]);
-        v.extend_from_slice(&[0.0; 3]);
-        v.extend_from_slice(&g.sh[i * k]);
-        for c in 0..3 {
-            for kk in 1..k {
-                v.push(g.sh[i * k + kk][c]);
-            }
-        }
-        let o = (g.opacities[i] as f64).clamp(1e-7, 1.0 - 1e-7);
-        v.push((o / (1.0 - o)).ln() as f32);
-        v.extend(g.scales[i].map(|s| s.max(1e-30).ln()));
-        let q = g.quats_wxyz[i];
-        let n = (q.iter().map(|x| x * x).sum::<f32>()).sqrt();
-        v.extend(if n > 0.0 { q.map(|x| x / n) } else { [1.0, 0.0, 0.0, 0.0] });
-        for x in v {
-            out.extend_from_slice(&x.to_le_bytes());
-        }
+        encode_record(&mut out, g.means[i], g.scales[i], g.quats_wxyz[i], g.opacities[i], &g.sh[i * k..(i + 1) * k]);
     }
     Ok(out)
 }

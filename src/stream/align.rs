@@ -333,31 +333,13 @@ mod tests {
     use super::*;
     use nalgebra::Matrix4;
 
-    /// Deterministic uniform / normal numbers (64-bit LCG, Box–Muller), so the tests need no `rand`.
-    struct Lcg(u64);
-
-    impl Lcg {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let (u1, u2) = (self.uniform(), self.uniform());
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-        }
-        fn vec3(&mut self, sigma: f64) -> Vector3<f64> {
-            Vector3::new(self.normal(), self.normal(), self.normal()) * sigma
-        }
-        fn box3(&mut self, half: f64) -> Vector3<f64> {
-            Vector3::new(self.uniform(), self.uniform(), self.uniform()).map(|u| (2.0 * u - 1.0) * half)
-        }
-    }
+    use crate::stream::test_rng::TestRng;
 
     fn known() -> Sim3 {
         Sim3 { rotation: so3_exp(&Vector3::new(0.3, -1.1, 0.7)), translation: Vector3::new(2.0, -0.5, 4.0), scale: 2.7 }
     }
 
-    fn cloud(rng: &mut Lcg, n: usize) -> Vec<Vector3<f64>> {
+    fn cloud(rng: &mut TestRng, n: usize) -> Vec<Vector3<f64>> {
         (0..n).map(|_| rng.box3(1.0) + Vector3::new(0.2, 0.1, 3.0)).collect()
     }
 
@@ -422,7 +404,7 @@ mod tests {
 
     #[test]
     fn umeyama_recovers_a_known_sim3_exactly() {
-        let mut rng = Lcg(1);
+        let mut rng = TestRng::new(1);
         let src = cloud(&mut rng, 200);
         let truth = known();
         let dst: Vec<_> = src.iter().map(|p| truth.apply(p)).collect();
@@ -438,7 +420,7 @@ mod tests {
 
     #[test]
     fn se3_mode_keeps_scale_one() {
-        let mut rng = Lcg(2);
+        let mut rng = TestRng::new(2);
         let src = cloud(&mut rng, 100);
         let rigid = Sim3 { scale: 1.0, ..known() };
         let w = vec![1.0; src.len()];
@@ -465,7 +447,7 @@ mod tests {
     /// is off by the scene's size.
     #[test]
     fn irls_survives_thirty_percent_gross_outliers() {
-        let mut rng = Lcg(3);
+        let mut rng = TestRng::new(3);
         let truth = known();
         let src = cloud(&mut rng, 2000);
         let sigma = 0.05; // per axis; the residual norm is about σ·√3
@@ -495,7 +477,7 @@ mod tests {
 
     #[test]
     fn mirrored_points_give_a_proper_rotation() {
-        let mut rng = Lcg(4);
+        let mut rng = TestRng::new(4);
         let mirror = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
         // a planar cloud (z = 0) mirrored in the x-z plane is a half turn about x: fitted exactly, det +1
         let planar: Vec<_> = (0..50).map(|_| Vector3::new(rng.normal(), rng.normal(), 0.0)).collect();

@@ -123,8 +123,7 @@ impl GaussianPlyWriter {
         Ok(Self { dest: dest.to_path_buf(), records_path, records: BufWriter::new(file), count: 0, sh_degree: None })
     }
 
-    /// Appends one Gaussian in the INRIA layout (log scales, logit opacity, normalised quaternion, f_rest
-    /// channel-major), the same encoding as splat-wgpu's writer.
+    /// Appends one Gaussian (splat-wgpu's INRIA encoding, [`splat_wgpu::ply::encode_record`]).
     pub fn push(&mut self, s: &Splat<'_>) -> Result<()> {
         let k = s.sh.len();
         let degree = ((k as f64).sqrt() as u32).saturating_sub(1);
@@ -134,21 +133,9 @@ impl GaussianPlyWriter {
             Some(d) if d != degree => bail!("Gaussians of SH degree {d} and {degree} in one file"),
             Some(_) => {}
         }
-        let mut v: Vec<f32> = Vec::with_capacity(14 + 3 * k);
-        v.extend_from_slice(&s.mean);
-        v.extend_from_slice(&[0.0; 3]);
-        v.extend_from_slice(&s.sh[0]);
-        for c in 0..3 {
-            v.extend(s.sh[1..].iter().map(|coef| coef[c]));
-        }
-        let o = (s.opacity as f64).clamp(1e-7, 1.0 - 1e-7);
-        v.push((o / (1.0 - o)).ln() as f32);
-        v.extend(s.scales.map(|x| x.max(1e-30).ln()));
-        let n = s.quat_wxyz.iter().map(|x| x * x).sum::<f32>().sqrt();
-        v.extend(if n > 0.0 && n.is_finite() { s.quat_wxyz.map(|x| x / n) } else { [1.0, 0.0, 0.0, 0.0] });
-        for x in v {
-            self.records.write_all(&x.to_le_bytes())?;
-        }
+        let mut record = Vec::with_capacity((14 + 3 * k) * 4);
+        splat_wgpu::ply::encode_record(&mut record, s.mean, s.scales, s.quat_wxyz, s.opacity, s.sh);
+        self.records.write_all(&record)?;
         self.count += 1;
         Ok(())
     }
@@ -161,16 +148,7 @@ impl GaussianPlyWriter {
     pub fn finish(mut self) -> Result<PathBuf> {
         self.records.flush()?;
         let degree = self.sh_degree.context("no Gaussians to write")?;
-        let k = ((degree + 1) * (degree + 1)) as usize;
-        let mut head = String::from("ply\nformat binary_little_endian 1.0\n");
-        head += &format!("comment Exported by nodrift3r (streamed)\ncomment SH degree: {degree}\nelement vertex {}\n", self.count);
-        let mut names: Vec<String> = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"].iter().map(|s| s.to_string()).collect();
-        names.extend((0..3 * (k - 1)).map(|j| format!("f_rest_{j}")));
-        names.extend(["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"].iter().map(|s| s.to_string()));
-        for n in &names {
-            head += &format!("property float {n}\n");
-        }
-        head += "end_header\n";
+        let head = splat_wgpu::ply::ply_header(self.count, degree, "Exported by nodrift3r (streamed)");
         let records_path = self.records_path.clone();
         let result = crate::atomic_file::write_atomically(&self.dest, |tmp| {
             let mut out = BufWriter::new(std::fs::File::create(tmp)?);

@@ -21,6 +21,37 @@ pub mod source;
 pub mod stitch;
 pub mod store;
 
+/// Seeded normal and uniform numbers for the stream modules' tests.
+#[cfg(test)]
+pub(crate) mod test_rng {
+    use nalgebra::Vector3;
+    use rand::{rngs::StdRng, Rng, SeedableRng};
+    use rand_distr::StandardNormal;
+
+    pub struct TestRng(StdRng);
+
+    impl TestRng {
+        pub fn new(seed: u64) -> Self {
+            Self(StdRng::seed_from_u64(seed))
+        }
+        pub fn uniform(&mut self) -> f64 {
+            self.0.random::<f64>()
+        }
+        pub fn normal(&mut self) -> f64 {
+            self.0.sample(StandardNormal)
+        }
+        pub fn vec3(&mut self, sigma: f64) -> Vector3<f64> {
+            Vector3::new(self.normal(), self.normal(), self.normal()) * sigma
+        }
+        pub fn box3(&mut self, half: f64) -> Vector3<f64> {
+            Vector3::new(self.uniform(), self.uniform(), self.uniform()).map(|u| (2.0 * u - 1.0) * half)
+        }
+        pub fn vec7(&mut self, sigma: f64) -> super::align::Vector7 {
+            super::align::Vector7::from_fn(|_, _| self.normal() * sigma)
+        }
+    }
+}
+
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -537,22 +537,7 @@ mod tests {
     use super::*;
     use nalgebra::{DMatrix, DVector};
 
-    /// Deterministic normal numbers (64-bit LCG, Box–Muller), so the tests need no `rand`.
-    struct Lcg(u64);
-
-    impl Lcg {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let (u1, u2) = (self.uniform(), self.uniform());
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-        }
-        fn vec7(&mut self, sigma: f64) -> Vector7 {
-            Vector7::from_fn(|_, _| self.normal() * sigma)
-        }
-    }
+    use crate::stream::test_rng::TestRng;
 
     fn xi(v: [f64; 7]) -> Vector7 {
         Vector7::from_column_slice(&v)
@@ -588,7 +573,7 @@ mod tests {
         let mut edges = sequential_edges(&truth, &Sim3::identity());
         edges.push(Edge::loop_closure(7, 0, relative(&truth, 7, 0)));
         edges.push(Edge::loop_closure(2, 6, relative(&truth, 2, 6)));
-        let mut rng = Lcg(11);
+        let mut rng = TestRng::new(11);
         let start: Vec<Sim3> = truth
             .iter()
             .enumerate()
@@ -701,7 +686,7 @@ mod tests {
     fn block_cholesky_matches_a_dense_solve() {
         // a chain of 9 blocks with two long loops (fill-in), random SPD blocks
         let n = 9;
-        let mut rng = Lcg(5);
+        let mut rng = TestRng::new(5);
         let mut dense = DMatrix::<f64>::zeros(7 * n, 7 * n);
         let mut pairs: Vec<(usize, usize)> = (0..n - 1).map(|k| (k, k + 1)).collect();
         pairs.extend([(0, 8), (2, 6)]);
@@ -741,7 +726,7 @@ mod tests {
                 Sim3::exp(&xi([0.0, a, 0.0, 5.0 * a.sin(), 0.01 * k as f64, 5.0 - 5.0 * a.cos(), 0.1 * a.sin()]))
             })
             .collect();
-        let mut rng = Lcg(9);
+        let mut rng = TestRng::new(9);
         let mut edges: Vec<Edge> = (0..n - 1)
             .map(|k| Edge::sequential(k, k + 1, relative(&truth, k, k + 1).compose(&Sim3::exp(&rng.vec7(0.002)))))
             .collect();

@@ -32,6 +32,22 @@ var<workgroup> s_color_depth: array<vec4<f32>, BATCH>;
 // under the 16 KiB WebGPU default).
 var<workgroup> s_red4: array<vec4<f32>, 256>;
 var<workgroup> s_red1: array<f32, 256>;
+
+// Lane `lane`'s five partial gradients summed over the 256 / BATCH groups in a fixed order (group 0 first), written to
+// isect_grad[at..at + 5]: no float atomics, so a backward is bit-reproducible.
+fn store_group_sum(lane: u32, at: u32) {
+    var a = s_red4[lane];
+    var b = s_red1[lane];
+    for (var k = 1u; k < 256u / BATCH; k++) {
+        a += s_red4[k * BATCH + lane];
+        b += s_red1[k * BATCH + lane];
+    }
+    isect_grad[at] = a.x;
+    isect_grad[at + 1u] = a.y;
+    isect_grad[at + 2u] = a.z;
+    isect_grad[at + 3u] = a.w;
+    isect_grad[at + 4u] = b;
+}
 var<workgroup> max_last: atomic<u32>;
 var<workgroup> s_flag: u32;
 
@@ -137,34 +153,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
         workgroupBarrier();
         let ob = 10u * j;  // used where li < count, i.e. li == lane in group 0: j is that Gaussian's position
         if (li < count) {
-            var a = s_red4[li];
-            var b = s_red1[li];
-            for (var k = 1u; k < 256u / BATCH; k++) {
-                a += s_red4[k * BATCH + li];
-                b += s_red1[k * BATCH + li];
-            }
-            isect_grad[ob] = a.x;
-            isect_grad[ob + 1u] = a.y;
-            isect_grad[ob + 2u] = a.z;
-            isect_grad[ob + 3u] = a.w;
-            isect_grad[ob + 4u] = b;
+            store_group_sum(li, ob);
         }
         workgroupBarrier();
         s_red4[li] = vec4<f32>(g_op, g_col);
         s_red1[li] = g_dep;
         workgroupBarrier();
         if (li < count) {
-            var a = s_red4[li];
-            var b = s_red1[li];
-            for (var k = 1u; k < 256u / BATCH; k++) {
-                a += s_red4[k * BATCH + li];
-                b += s_red1[k * BATCH + li];
-            }
-            isect_grad[ob + 5u] = a.x;
-            isect_grad[ob + 6u] = a.y;
-            isect_grad[ob + 7u] = a.z;
-            isect_grad[ob + 8u] = a.w;
-            isect_grad[ob + 9u] = b;
+            store_group_sum(li, ob + 5u);
         }
         hi = lo;
     }

@@ -9,6 +9,31 @@ use anyhow::{Context, Result};
 use crate::device::ComputeDevice;
 use crate::model::blas::{self, Precision};
 
+/// The compute options `reconstruct` and `bench` share (flattened into their arguments).
+#[derive(clap::Args, Debug, Clone)]
+pub struct ComputeArgs {
+    /// CPU threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Precision of the network's matrix products: f32, or bf16 (bf16 operands, f32 accumulation; needs an MKL
+    /// build and a CPU with AMX-BF16 or AVX512-BF16).
+    #[arg(long, default_value = "f32")]
+    pub dtype: String,
+    /// cpu, or cuda[:N] when built with `--features cuda`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+impl ComputeArgs {
+    /// Sizes the thread pool and sets the precision; the device the command runs on.
+    pub fn apply(&self) -> Result<ComputeDevice> {
+        set_threads(self.threads)?;
+        let device: ComputeDevice = self.device.parse()?;
+        set_precision(&self.dtype, device)?;
+        Ok(device)
+    }
+}
+
 pub fn set_threads(threads: Option<usize>) -> Result<()> {
     if let Some(n) = threads {
         anyhow::ensure!(n > 0, "--threads must be at least 1");

@@ -4,7 +4,7 @@ use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;
 
-use crate::cli::{parse_view_counts, set_precision, set_threads};
+use crate::cli::{parse_view_counts, ComputeArgs};
 use crate::device::ComputeDevice;
 
 #[derive(Args)]
@@ -21,15 +21,8 @@ pub struct BenchArgs {
     /// Runs per configuration; the best is reported.
     #[arg(long, default_value_t = 3)]
     repeats: usize,
-    #[arg(long)]
-    threads: Option<usize>,
-    /// Precision of the network's matrix products: f32, or bf16 (bf16 operands, f32 accumulation; needs an MKL
-    /// build and a CPU with AMX-BF16 or AVX512-BF16).
-    #[arg(long, default_value = "f32")]
-    dtype: String,
-    /// `cpu`, or `cuda[:N]` when built with `--features cuda` (inference, and with --train the training step).
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    #[command(flatten)]
+    compute: ComputeArgs,
     /// With a CUDA device: let f32 matmuls use TF32 tensor cores (candle's default, as torch's, is full f32).
     #[arg(long)]
     tf32: bool,
@@ -81,11 +74,9 @@ pub struct BenchArgs {
 
 /// Runs `nodrift3r bench`.
 pub fn run(args: BenchArgs) -> Result<()> {
-    set_threads(args.threads)?;
     let views = parse_view_counts(&args.views)?;
     anyhow::ensure!(views.iter().all(|&v| v > 0), "--views must be positive");
-    let device: ComputeDevice = args.device.parse()?;
-    set_precision(&args.dtype, device)?;
+    let device = args.compute.apply()?;
     anyhow::ensure!(!args.tf32 || device != ComputeDevice::Cpu, "--tf32 is for a CUDA device");
     if let Some(scene) = &args.stream {
         return bench_stream_cli(&args, scene);

@@ -5,8 +5,7 @@ use clap::Args;
 use std::path::PathBuf;
 
 use super::{Engine, ReconstructOptions};
-use crate::cli::{set_precision, set_threads};
-use crate::device::ComputeDevice;
+use crate::cli::ComputeArgs;
 use crate::export::{self, ExportFormat};
 use crate::inputs::{self, video::Sampling, InputOptions};
 use crate::stream::{self, plan::ChunkShape, retrieval::Descriptor, StreamRequest};
@@ -77,16 +76,8 @@ pub struct ReconstructArgs {
     /// Streaming: at most this many points in points.ply (voxel-downsampled; the voxel grows to fit).
     #[arg(long, default_value_t = 2_000_000)]
     max_points: usize,
-    /// CPU threads (default: all cores).
-    #[arg(long)]
-    threads: Option<usize>,
-    /// Precision of the network's matrix products: f32, or bf16 (bf16 operands, f32 accumulation; needs an MKL
-    /// build and a CPU with AMX-BF16 or AVX512-BF16).
-    #[arg(long, default_value = "f32")]
-    dtype: String,
-    /// cpu, or cuda[:N] when built with the `cuda` feature.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    #[command(flatten)]
+    compute: ComputeArgs,
     /// Seed of the RANSAC ray-pose solver and point subsampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -94,9 +85,7 @@ pub struct ReconstructArgs {
 
 /// Runs `nodrift3r reconstruct`.
 pub fn run(args: ReconstructArgs) -> Result<()> {
-    set_threads(args.threads)?;
-    let device: ComputeDevice = args.device.parse()?;
-    set_precision(&args.dtype, device)?;
+    let device = args.compute.apply()?;
     let shape = ChunkShape { chunk: args.chunk.unwrap_or(ChunkShape::default().chunk), overlap: args.overlap.unwrap_or(ChunkShape::default().overlap) };
     shape.validate()?;
     let descriptor: Descriptor = args.loop_descriptor.parse()?;

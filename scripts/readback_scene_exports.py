@@ -2,11 +2,12 @@
 
     python scripts/readback_scene_exports.py OUT REPORT.json   # python: the venv of scripts/fetch_readback_tools.sh
 
-COLMAP: pycolmap reads OUT/colmap/sparse/0 (cameras, poses, points, tracks); every track must point at a 2D point
-that points back, and pycolmap's own projection of each point into the image that observed it gives the recorded
-pixel (`colmap_max_reprojection_px`). nerfstudio: plain json reads OUT/transforms/transforms.json and plyfile the
-cloud its `ply_file_path` names; each COLMAP point projected with the transforms camera of its image, by
-nerfstudio's OpenGL convention (camera looks down -z, y up), lands on the same pixel (`transforms_max_reprojection_px`).
+COLMAP: pycolmap reads OUT/colmap/sparse/0 (cameras, poses, points, tracks); every track element must point at a 2D
+point that points back (one per image), and pycolmap's own projection of each point into every image that observes
+it gives the recorded pixel (`colmap_max_reprojection_px`). nerfstudio: plain json reads
+OUT/transforms/transforms.json and plyfile the cloud its `ply_file_path` names; each COLMAP observation projected with
+the transforms camera of its image, by nerfstudio's OpenGL convention (camera looks down -z, y up), lands on the same
+pixel (`transforms_max_reprojection_px`).
 Tests/exports_scene.rs runs this and compares the report with the project's own outputs.
 """
 
@@ -41,15 +42,15 @@ def read_colmap(root: Path):
     points, worst, observations = [], 0.0, []
     for pid, p in sorted(rec.points3D.items()):
         track = [(e.image_id, e.point2D_idx) for e in p.track.elements]
-        assert len(track) == 1, f"point {pid}: track of {len(track)}"
-        iid, idx = track[0]
-        p2d = rec.images[iid].points2D[idx]
-        assert p2d.point3D_id == pid, f"point {pid}: image {iid} 2D point {idx} names point {p2d.point3D_id}"
-        pose, cam = poses[iid]
-        uv = cam.img_from_cam(pose * p.xyz)
-        worst = max(worst, float(np.abs(uv - p2d.xy).max()))
-        points.append({"xyz": [float(v) for v in p.xyz], "rgb": [int(v) for v in p.color]})
-        observations.append((rec.images[iid].name, p.xyz, p2d.xy))
+        assert track and len({iid for iid, _ in track}) == len(track), f"point {pid}: track {track}"
+        for iid, idx in track:
+            p2d = rec.images[iid].points2D[idx]
+            assert p2d.point3D_id == pid, f"point {pid}: image {iid} 2D point {idx} names point {p2d.point3D_id}"
+            pose, cam = poses[iid]
+            uv = cam.img_from_cam(pose * p.xyz)
+            worst = max(worst, float(np.abs(uv - p2d.xy).max()))
+            observations.append((rec.images[iid].name, p.xyz, p2d.xy))
+        points.append({"xyz": [float(v) for v in p.xyz], "rgb": [int(v) for v in p.color], "track_length": len(track)})
     return {"cameras": cameras, "images": images, "points": points, "colmap_max_reprojection_px": worst}, observations
 
 

@@ -3,15 +3,23 @@
 //! scripts/fetch_readback_tools.sh installs; the test fails, naming that script, when the venv is missing).
 //!
 //! One run of the tiny model on the three example photos writes cameras.json, points.ply and both layouts; every
-//! reader must see the same cameras (1e-9 relative), the processed images and the `points` export's cloud.
+//! reader must see the same cameras (1e-9 relative), the processed images and the `points` export's cloud. The
+//! COLMAP export's multi-view tracks are checked on a prediction with exact cameras and depth (the synthetic room),
+//! against the views that truly see each point, and through pycolmap's bundle adjustment.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
+use image::RgbImage;
+use nalgebra::{Matrix3, Matrix4, Vector4};
 use nodrift3r::data::formats::{colmap, nerfstudio};
+use nodrift3r::data::synthetic::{self, CameraPath};
 use nodrift3r::data::{Frame, Scene};
 use nodrift3r::export::cameras::{read_cameras, CameraRecord};
+use nodrift3r::export::points::{colored_points, PointsOptions};
+use nodrift3r::export::posed_scene::INIT_MAX_POINTS;
+use nodrift3r::prediction::Prediction;
 use serde_json::Value;
 
 const FETCH_SCRIPT: &str = "scripts/fetch_readback_tools.sh";
@@ -124,19 +132,25 @@ fn own_colmap_reader_sees_the_cameras_binary_and_text() {
 }
 
 #[test]
-fn colmap_points_are_the_points_export_with_one_observation_each() {
+fn colmap_points_are_the_points_export_seen_by_two_views_or_more() {
     let out = exported();
     let pts = colmap::read_points3d(&out.join("colmap")).unwrap();
     let ply = read_points_ply(&out.join("points.ply"));
-    // 3 views of 98x70 keep far fewer than INIT_MAX_POINTS, so no subsample: the same cloud as `points`
-    assert!(!pts.is_empty() && pts.len() == ply.len(), "{} COLMAP points, {} in points.ply", pts.len(), ply.len());
-    for (j, (p, (xyz, rgb))) in pts.iter().zip(&ply).enumerate() {
+    // 3 views of 98x70 keep far fewer than INIT_MAX_POINTS, so no subsample: the `points` cloud, in its order, less
+    // the points no second view confirms (the random-weight model's geometry is meaningless, so which ones is
+    // arbitrary; the shape of the tracks is not)
+    assert!(!pts.is_empty() && pts.len() <= ply.len(), "{} COLMAP points, {} in points.ply", pts.len(), ply.len());
+    let mut rest = ply.iter();
+    for (j, p) in pts.iter().enumerate() {
         assert_eq!(p.id, j as u64 + 1);
-        assert_eq!(p.xyz, xyz.map(f64::from), "point {j}");
-        assert_eq!(&p.rgb, rgb, "point {j} colour");
-        assert!(p.track.len() == 1 && (1..=3).contains(&p.track[0].0), "point {j} track {:?}", p.track);
+        assert!(rest.any(|(xyz, rgb)| p.xyz == xyz.map(f64::from) && &p.rgb == rgb), "point {j} is not in points.ply after point {}", j.max(1) - 1);
+        let mut images: Vec<u32> = p.track.iter().map(|t| t.0).collect();
+        images.sort_unstable();
+        images.dedup();
+        assert!(p.track.len() >= 2 && images.len() == p.track.len() && images.iter().all(|i| (1..=3).contains(i)), "point {j} track {:?}", p.track);
     }
     assert!(pts.iter().any(|p| p.rgb != pts[0].rgb), "every point has the same colour");
+    eprintln!("{} of {} points seen by >= 2 views", pts.len(), ply.len());
 }
 
 #[test]
@@ -200,14 +214,17 @@ fn pycolmap_and_plyfile_read_the_same_scene() {
         }
     }
     let points = col["points"].as_array().unwrap();
-    assert_eq!(points.len(), ply.len());
+    let ours = colmap::read_points3d(&exported().join("colmap")).unwrap();
+    assert_eq!(points.len(), ours.len());
     let total: u64 = images.iter().map(|im| im["num_points2D"].as_u64().unwrap()).sum();
-    assert_eq!(total as usize, ply.len(), "one 2D observation per point");
-    for (p, (xyz, rgb)) in points.iter().zip(&ply) {
+    let observations: usize = ours.iter().map(|p| p.track.len()).sum();
+    assert_eq!(total as usize, observations, "one 2D point per track element");
+    for (p, q) in points.iter().zip(&ours) {
         // serde_json parses floats to within an ulp, not exactly
-        assert!((0..3).all(|i| (f(&p["xyz"][i]) - xyz[i] as f64).abs() <= 1e-12 && p["rgb"][i].as_u64() == Some(rgb[i] as u64)), "{p} vs {xyz:?} {rgb:?}");
+        assert!((0..3).all(|i| (f(&p["xyz"][i]) - q.xyz[i]).abs() <= 1e-12 && p["rgb"][i].as_u64() == Some(q.rgb[i] as u64)), "{p} vs {q:?}");
+        assert_eq!(p["track_length"].as_u64(), Some(q.track.len() as u64), "pycolmap's track of {q:?}");
     }
-    // pycolmap's own projection puts each point on the pixel that observed it (the pose convention is right)
+    // pycolmap's own projection puts each point on every pixel that observes it (the pose convention is right)
     assert!(f(&col["colmap_max_reprojection_px"]) < 1e-3, "reprojection {}", col["colmap_max_reprojection_px"]);
 
     let tf = &report["transforms"];
@@ -249,5 +266,136 @@ fn bad_requests_fail_before_writing_anything() {
         assert!(err.contains(needle) && !err.contains("panicked"), "{extra:?}: {err}");
         let left: Vec<_> = std::fs::read_dir(&out).map(|d| d.map(|e| e.unwrap().file_name()).collect()).unwrap_or_default();
         assert!(left.is_empty(), "{extra:?} left {left:?}");
+    }
+}
+
+/// The synthetic room ([`synthetic::exact_depth`]) seen by `n` cameras on its orbit path, as a prediction whose
+/// cameras and depth are exact: the depth of pixel (col, row) is the room's along the ray through image coordinates
+/// (col, row), the lifting's convention, hence `exact_depth`'s pixel-centre offset moved by half a pixel.
+fn exact_room_prediction(n: usize, width: usize, height: usize, fov_deg: f64) -> Prediction {
+    let f = width as f64 / 2.0 / (fov_deg.to_radians() / 2.0).tan();
+    let (cx, cy) = (width as f64 / 2.0, height as f64 / 2.0);
+    let k = Matrix3::new(f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0);
+    let w2c: Vec<Matrix4<f64>> = (0..n).map(|i| synthetic::path_pose(CameraPath::Orbit, i, n, &[0.0; 6])).collect();
+    let depth: Vec<f32> = w2c.iter().flat_map(|m| synthetic::exact_depth(m, f, f, cx + 0.5, cy + 0.5, width, height)).collect();
+    let image = RgbImage::from_fn(width as u32, height as u32, |x, y| image::Rgb([(x * 255 / width as u32) as u8, (y * 255 / height as u32) as u8, 128]));
+    let cpu = candle_core::Device::Cpu;
+    Prediction {
+        names: (0..n).map(|i| format!("frame_{i:05}")).collect(),
+        height,
+        width,
+        images: vec![image; n],
+        depth: candle_core::Tensor::from_vec(depth, (n, height, width), &cpu).unwrap(),
+        conf: candle_core::Tensor::full(2f32, (n, height, width), &cpu).unwrap(),
+        ray: None,
+        ray_conf: None,
+        sky: None,
+        extrinsics: Some(w2c.iter().map(|m| m.fixed_view::<3, 4>(0, 0).into_owned()).collect()),
+        intrinsics: Some(vec![k; n]),
+        gaussians: None,
+        reference_view: 0,
+        is_metric: false,
+    }
+}
+
+/// `--export colmap` of a scene with exact cameras and depth: points join every view that sees them, and COLMAP's
+/// bundle adjustment (pycolmap, `scripts/colmap_tracks_ba.py`) uses the tracks: it leaves the exact model where it
+/// is, and pulls perturbed cameras back to it with only two frames held.
+#[test]
+fn colmap_tracks_join_the_views_of_an_exact_scene_and_bundle_adjust() {
+    let (n, w, h) = (8, 80, 60);
+    let pred = exact_room_prediction(n, w, h, 60.0);
+    let dir = temp_dir("tracks");
+    for (rel, bytes) in nodrift3r::export::posed_scene::colmap_files(&pred, 0, true).unwrap() {
+        let path = dir.join(rel);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, bytes).unwrap();
+    }
+    let model = dir.join("colmap/sparse/0");
+    let pts = colmap::read_points3d(&dir.join("colmap")).unwrap();
+    let text = temp_dir("tracks-text");
+    for f in ["cameras.txt", "images.txt", "points3D.txt"] {
+        std::fs::copy(model.join(f), text.join(f)).unwrap();
+    }
+    assert_eq!(colmap::read_points3d(&text).unwrap(), pts, "text and binary points3D differ");
+
+    // the truth: the room is convex and the cameras are inside it, so a point is seen by exactly the views it lies
+    // in front of and projects into (the grid hull the bilinear lookup covers); only pixels beside the open front,
+    // whose depth is 0, cannot confirm it
+    let cams = nodrift3r::export::cameras::cameras_of(&pred).unwrap().cameras;
+    let visible = |xyz: [f64; 3]| -> Vec<u32> {
+        let x = Vector4::new(xyz[0], xyz[1], xyz[2], 1.0);
+        let sees = |c: &CameraRecord| {
+            let cam = Matrix4::from_fn(|r, k| c.w2c[r][k]) * x;
+            let (u, v) = (c.fx * cam.x / cam.z + c.cx, c.fy * cam.y / cam.z + c.cy);
+            // (slack for the lifting view's own border pixels, which the f32 points reproject to within 1e-6 px)
+            let inside = |x: f64, n: usize| (-1e-4..=(n - 1) as f64 + 1e-4).contains(&x);
+            cam.z > 0.0 && inside(u, w) && inside(v, h)
+        };
+        cams.iter().enumerate().filter(|(_, c)| sees(c)).map(|(i, _)| i as u32 + 1).collect()
+    };
+    // every lifted point (all pixels pass: exact depth > 0 except the open front, uniform confidence) that two views
+    // or more truly see should be in the model, with (nearly) all of those views
+    let lifted = colored_points(&pred, &PointsOptions { max_points: INIT_MAX_POINTS, ..Default::default() }).unwrap();
+    let multi = lifted.xyz.iter().filter(|p| visible(p.map(f64::from)).len() >= 2).count();
+    let (mut seen, mut truly) = (0usize, 0usize);
+    for p in &pts {
+        let vis = visible(p.xyz);
+        assert!(p.track.iter().all(|t| vis.contains(&t.0)), "point {} observed where it is not visible: {:?} vs {vis:?}", p.id, p.track);
+        seen += p.track.len();
+        truly += vis.len();
+    }
+    let recall = seen as f64 / truly as f64;
+    let mean = seen as f64 / pts.len() as f64;
+    eprintln!(
+        "{} lifted points, {multi} seen by >= 2 views, {} kept; {seen} observations of the kept points' {truly} true ones (recall {recall:.4}), mean track {mean:.3}",
+        lifted.xyz.len(),
+        pts.len()
+    );
+    assert!(pts.len() <= multi && pts.len() as f64 >= 0.98 * multi as f64, "{} points kept of {multi} seen by >= 2 views", pts.len());
+    assert!(recall > 0.98, "the 1 % depth check drops true observations: recall {recall}");
+    assert!(mean > 2.0, "mean track {mean}");
+
+    let report = dir.join("ba.json");
+    let o = Command::new(tools_python()).arg(repo("scripts/colmap_tracks_ba.py")).arg(&model).arg(&report).output().unwrap();
+    assert!(o.status.success(), "pycolmap BA failed: {}", String::from_utf8_lossy(&o.stderr));
+    let r: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    eprintln!("{}", serde_json::to_string_pretty(&r).unwrap());
+    let t = &r["tracks"];
+    assert_eq!((t["points"].as_u64(), t["observations"].as_u64()), (Some(pts.len() as u64), Some(seen as u64)));
+    assert!(t["min_track_length"].as_u64() >= Some(2) && f(&t["mean_track_length"]) > 2.0, "{t}");
+    assert!(f(&t["max_reprojection_px"]) < 1e-3, "{t}");
+    // as exported: every observation is the point's projection, so BA has nothing to undo and must not drift
+    let a = &r["as_exported"];
+    let (before, after) = (f(&a["mean_reprojection_px_before"]), f(&a["mean_reprojection_px_after"]));
+    // (both are the f32 points' round-off, ~1e-7 px; BA moves it by as much)
+    assert!(before < 1e-5 && after <= before + 1e-6, "{a}");
+    assert!(f(&a["pose_change"]["max_rotation_deg"]) < 1e-3 && f(&a["pose_change"]["max_centre_distance"]) < 1e-4, "{a}");
+    // perturbed: the tracks tie the moved cameras to the two held ones, so BA converges back to the exported poses
+    let p = &r["perturbed"];
+    assert!(p["termination"] == "CONVERGENCE" && p["usable"] == true, "{p}");
+    let (before, after) = (f(&p["mean_reprojection_px_before"]), f(&p["mean_reprojection_px_after"]));
+    assert!(before > 1.0 && after < 1e-2, "{p}");
+    assert!(f(&p["pose_offset_before"]["max_rotation_deg"]) > 0.9, "{p}");
+    let spread = f(&p["camera_spread"]);
+    assert!(f(&p["pose_offset_after"]["max_rotation_deg"]) < 0.01 && f(&p["pose_offset_after"]["max_centre_distance"]) < 1e-3 * spread, "{p}");
+}
+
+/// One view has nothing to bundle-adjust: its model keeps every lifted point, each with its one observation.
+#[test]
+fn a_single_view_colmap_model_keeps_its_points() {
+    let pred = exact_room_prediction(1, 40, 30, 60.0);
+    let dir = temp_dir("single");
+    for (rel, bytes) in nodrift3r::export::posed_scene::colmap_files(&pred, 0, false).unwrap() {
+        let path = dir.join(rel);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, bytes).unwrap();
+    }
+    let pts = colmap::read_points3d(&dir.join("colmap")).unwrap();
+    let lifted = colored_points(&pred, &PointsOptions { max_points: INIT_MAX_POINTS, ..Default::default() }).unwrap();
+    assert_eq!(pts.len(), lifted.xyz.len());
+    for (j, (p, xyz)) in pts.iter().zip(&lifted.xyz).enumerate() {
+        assert_eq!(p.xyz, xyz.map(f64::from));
+        assert_eq!(p.track, [(1, j as u32)], "point {}", p.id); // the image lists its 2D points in point order
     }
 }

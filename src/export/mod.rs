@@ -10,6 +10,7 @@ pub mod posed_scene;
 pub mod scene_files;
 pub mod splat;
 pub mod spz;
+pub mod tracks;
 
 use anyhow::Result;
 

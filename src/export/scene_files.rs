@@ -1,8 +1,7 @@
 //! Posed-scene layouts other tools read: nerfstudio `transforms.json` (c2w in OpenGL axes, per-frame intrinsics,
 //! optionally `ply_file_path`) and COLMAP sparse models, text or binary (one PINHOLE camera per image, `qvec`/`tvec`
-//! of w2c, coloured points whose tracks name the pixel that observed them). Cameras come in as this project's
-//! records (OpenCV axes, w2c). The builders return file contents, so a caller can make every payload before it
-//! writes the first file.
+//! of w2c, coloured points with their tracks). Cameras come in as this project's records (OpenCV axes, w2c). The
+//! builders return file contents, so a caller can make every payload before it writes the first file.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -56,18 +55,18 @@ pub fn write_transforms(path: &Path, cameras: &[CameraRecord], file_path: impl F
     write_atomically(path, |tmp| Ok(std::fs::write(tmp, &bytes)?))
 }
 
-/// A 3D point of a sparse model, observed by one image at pixel `uv` (COLMAP image coordinates).
+/// A 3D point of a sparse model and its track: (index into the model's cameras, pixel `[x, y]` in COLMAP image
+/// coordinates), at most one observation per image.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SparsePoint {
     pub xyz: [f64; 3],
     pub rgb: [u8; 3],
-    /// index into the model's cameras
-    pub image: usize,
-    pub uv: [f64; 2],
+    pub track: Vec<(usize, [f64; 2])>,
 }
 
-/// A COLMAP model: camera and image `i` both get id `i + 1`, point `j` gets id `j + 1`, and each point's track is
-/// its one observation (the image's 2D points list it, so both sides of the correspondence agree).
+/// A COLMAP model: camera and image `i` both get id `i + 1`, point `j` gets id `j + 1`. Every track element is a 2D
+/// point of its image (the image lists its observations in point order, then track order), so both sides of the
+/// correspondence agree.
 pub struct SparseModel<'a> {
     pub cameras: &'a [CameraRecord],
     pub image_names: Vec<String>,
@@ -75,15 +74,22 @@ pub struct SparseModel<'a> {
 }
 
 impl SparseModel<'_> {
-    /// Per image, the points it observes in 2D-point order; and per point, its index in that list.
-    fn observations(&self) -> Result<(Vec<Vec<usize>>, Vec<usize>)> {
+    /// Per image, the observations it holds in 2D-point order as (point, track element); and per point, the index
+    /// of each of its track elements in its image's list.
+    fn observations(&self) -> Result<(Vec<Vec<(usize, usize)>>, Vec<Vec<usize>>)> {
         ensure!(self.image_names.len() == self.cameras.len(), "a sparse model needs one image name per camera");
         let mut per_image = vec![Vec::new(); self.cameras.len()];
         let mut slot = Vec::with_capacity(self.points.len());
         for (j, p) in self.points.iter().enumerate() {
-            ensure!(p.image < per_image.len(), "point {j} is observed by image {}, which does not exist", p.image);
-            slot.push(per_image[p.image].len());
-            per_image[p.image].push(j);
+            ensure!(!p.track.is_empty(), "point {j} has an empty track");
+            let mut slots = Vec::with_capacity(p.track.len());
+            for (t, &(image, _)) in p.track.iter().enumerate() {
+                ensure!(image < per_image.len(), "point {j} is observed by image {image}, which does not exist");
+                ensure!(p.track[..t].iter().all(|o| o.0 != image), "point {j} is observed twice by image {image}");
+                slots.push(per_image[image].len());
+                per_image[image].push((j, t));
+            }
+            slot.push(slots);
         }
         Ok((per_image, slot))
     }
@@ -108,14 +114,21 @@ impl SparseModel<'_> {
             writeln!(imgs, "{id} {qw} {qx} {qy} {qz} {tx} {ty} {tz} {id} {}", self.image_names[i])?;
             let obs: Vec<String> = per_image[i]
                 .iter()
-                .map(|&j| format!("{} {} {}", self.points[j].uv[0], self.points[j].uv[1], j + 1))
+                .map(|&(j, t)| {
+                    let [x, y] = self.points[j].track[t].1;
+                    format!("{x} {y} {}", j + 1)
+                })
                 .collect();
             writeln!(imgs, "{}", obs.join(" "))?;
         }
         let mut pts = String::from("# 3D point list: POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n");
         for (j, p) in self.points.iter().enumerate() {
             let ([x, y, z], [r, g, b]) = (p.xyz, p.rgb);
-            writeln!(pts, "{} {x} {y} {z} {r} {g} {b} 0 {} {}", j + 1, p.image + 1, slot[j])?;
+            write!(pts, "{} {x} {y} {z} {r} {g} {b} 0", j + 1)?;
+            for (&(image, _), s) in p.track.iter().zip(&slot[j]) {
+                write!(pts, " {} {s}", image + 1)?;
+            }
+            pts.push('\n');
         }
         Ok([("cameras.txt", cams.into_bytes()), ("images.txt", imgs.into_bytes()), ("points3D.txt", pts.into_bytes())])
     }
@@ -142,8 +155,8 @@ impl SparseModel<'_> {
             imgs.extend(self.image_names[i].as_bytes());
             imgs.push(0);
             imgs.extend(count(per_image[i].len()));
-            for &j in &per_image[i] {
-                self.points[j].uv.iter().for_each(|v| imgs.extend(v.to_le_bytes()));
+            for &(j, t) in &per_image[i] {
+                self.points[j].track[t].1.iter().for_each(|v| imgs.extend(v.to_le_bytes()));
                 imgs.extend((j as u64 + 1).to_le_bytes());
             }
         }
@@ -151,10 +164,12 @@ impl SparseModel<'_> {
             pts.extend((j as u64 + 1).to_le_bytes());
             p.xyz.iter().for_each(|v| pts.extend(v.to_le_bytes()));
             pts.extend(p.rgb);
-            pts.extend(0f64.to_le_bytes()); // reprojection error: the point lies on its pixel's ray by construction
-            pts.extend(1u64.to_le_bytes()); // track length
-            pts.extend((p.image as u32 + 1).to_le_bytes());
-            pts.extend((slot[j] as u32).to_le_bytes());
+            pts.extend(0f64.to_le_bytes()); // reprojection error: the exports' observations are the point's projections
+            pts.extend((p.track.len() as u64).to_le_bytes());
+            for (&(image, _), &s) in p.track.iter().zip(&slot[j]) {
+                pts.extend((image as u32 + 1).to_le_bytes());
+                pts.extend((s as u32).to_le_bytes());
+            }
         }
         Ok([("cameras.bin", cams), ("images.bin", imgs), ("points3D.bin", pts)])
     }

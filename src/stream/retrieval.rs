@@ -628,17 +628,14 @@ mod tests {
         assert!(loop_chunk_frames(5, 50, 1000, 0).is_err());
     }
 
-    /// 3,000 frames of 384: `cargo test --release -- --ignored --nocapture`
+    /// A 3,000-frame sequence of 384-channel descriptors: the planted revisit is found among everything else.
     #[test]
-    #[ignore]
     fn three_thousand_frames() {
         let mut rng = Rng(11);
         let (n, dim) = (3000, 384);
         let mut d = walk(n, dim, &mut rng);
         plant(&mut d, 500, 2500, 21, &mut rng);
-        let t = std::time::Instant::now();
         let loops = find_loops(&d, &LoopSearch::default()).unwrap();
-        eprintln!("{n} x {dim}: {} loops in {:.3} s on {} threads", loops.len(), t.elapsed().as_secs_f64(), rayon::current_num_threads());
         assert!(loops.iter().any(|c| (c.a, c.b) == (510, 2510)), "{loops:?}");
     }
 }

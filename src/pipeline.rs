@@ -247,7 +247,7 @@ impl Run {
         let mut payloads: Vec<(PathBuf, Vec<u8>)> = Vec::new();
         for f in formats {
             let (name, bytes) = match f {
-                ExportFormat::Npz => continue, // encoded straight to its file below
+                ExportFormat::Npz | ExportFormat::Depth => continue, // encoded straight to their files below
                 ExportFormat::Cameras => ("cameras.json", serde_json::to_vec_pretty(&export::cameras::cameras_of(pred)?)?),
                 ExportFormat::Points => ("points.ply", export::points::points_ply_bytes(points.unwrap())),
                 ExportFormat::Glb => ("scene.glb", export::glb::to_glb_bytes(&export::glb::scene_of(pred, points.unwrap())?)?),
@@ -266,6 +266,13 @@ impl Run {
             payloads.push((out_dir.join(name), bytes));
         }
         let mut written = Vec::new();
+        if formats.contains(&ExportFormat::Depth) {
+            let depth = pred.depth.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
+            let (h, w) = (pred.height, pred.width);
+            for (i, name) in pred.names.iter().enumerate() {
+                written.push(export::depth_npy(&out_dir.join("depth"), name, &depth[i * h * w..(i + 1) * h * w], h, w, 1.0)?);
+            }
+        }
         if formats.contains(&ExportFormat::Npz) {
             let p = out_dir.join("results.npz");
             export::npz::write_npz(pred, &p)?;

@@ -231,6 +231,20 @@ fn gaussians_export_reads_back_as_a_3dgs_ply() {
     assert!(g.opacities.iter().all(|&o| (0.0..=1.0).contains(&o)));
 }
 
+/// `--export depth`: one float32 [H, W] .npy per view, equal to results.npz's depth of that view.
+#[test]
+fn depth_maps_export_one_npy_per_view_equal_to_the_npz_depth() {
+    let out = temp_dir("depth").join("out");
+    let o = reconstruct(&[&example(0), &example(1)], &tiny_model(), &out, &["--export", "depth,npz"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let npz = candle_core::Tensor::read_npz(out.join("results.npz")).unwrap();
+    let depth = &npz.iter().find(|(k, _)| k == "depth").unwrap().1;
+    for (i, name) in ["view_0", "view_1"].iter().enumerate() {
+        let d = candle_core::Tensor::read_npy(out.join("depth").join(format!("{name}.npy"))).unwrap();
+        assert_eq!(d.to_vec2::<f32>().unwrap(), depth.get(i).unwrap().to_vec2::<f32>().unwrap(), "{name}");
+    }
+}
+
 #[test]
 fn exports_the_model_cannot_make_fail_before_writing_anything() {
     let out = temp_dir("metric").join("out");

@@ -275,7 +275,7 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
     let mut c = bin();
     c.arg("reconstruct").arg(&images).arg("--model").arg(tiny_model()).arg("-o").arg(&out);
     c.args(["--process-res", "42", "--threads", "2", "--chunk", "12", "--overlap", "4", "--no-loop-closure"]);
-    c.args(["--export", "cameras,points,gs_ply,spz,splat", "--max-points", "300"]);
+    c.args(["--export", "cameras,points,gs_ply,spz,splat,depth", "--max-points", "300"]);
     let o = c.output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let g = splat_wgpu::ply::read_ply(&out.join("gaussians.ply")).unwrap();
@@ -288,6 +288,13 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
     for name in ["gaussians.spz", "gaussians.splat"] {
         assert!(std::fs::metadata(out.join(name)).unwrap().len() > 0, "{name}");
     }
+    // one depth map per frame, named like its camera, in the stitched world's units
+    let cams: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("cameras.json")).unwrap()).unwrap();
+    for cam in cams["cameras"].as_array().unwrap() {
+        let d = candle_core::Tensor::read_npy(out.join("depth").join(format!("{}.npy", cam["name"].as_str().unwrap()))).unwrap();
+        assert_eq!(d.dims(), [cam["height"].as_u64().unwrap() as usize, cam["width"].as_u64().unwrap() as usize]);
+    }
+    assert_eq!(std::fs::read_dir(out.join("depth")).unwrap().count(), 30);
     let ply = std::fs::read(out.join("points.ply")).unwrap();
     let header = String::from_utf8_lossy(&ply[..200]).to_string();
     let count: usize = header.split("element vertex ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap();

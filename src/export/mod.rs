@@ -12,7 +12,8 @@ pub mod splat;
 pub mod spz;
 pub mod tracks;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
+use std::path::{Path, PathBuf};
 
 /// The temporary-name-then-rename writer every export goes through (it lives below `export`, in [`crate::atomic_file`],
 /// because the model and training checkpoints use it too).
@@ -34,10 +35,12 @@ pub enum ExportFormat {
     Colmap,
     /// `transforms/`: images + nerfstudio `transforms.json` + init point cloud
     Transforms,
+    /// `depth/<view>.npy`: each view's depth map, float32 [H, W], in the world frame's units
+    Depth,
 }
 
 /// What `--export` takes (its help and its error message).
-pub const FORMAT_NAMES: &str = "npz | cameras | points | gs_ply | glb | spz | splat | colmap | transforms";
+pub const FORMAT_NAMES: &str = "npz | cameras | points | gs_ply | glb | spz | splat | colmap | transforms | depth";
 
 /// Options of the exports beyond the format list.
 #[derive(Debug, Clone, Copy, Default)]
@@ -66,6 +69,7 @@ impl ExportFormat {
             Self::Splat => "splat",
             Self::Colmap => "colmap",
             Self::Transforms => "transforms",
+            Self::Depth => "depth",
         }
     }
 }
@@ -83,6 +87,7 @@ impl std::str::FromStr for ExportFormat {
             "splat" => Self::Splat,
             "colmap" => Self::Colmap,
             "transforms" => Self::Transforms,
+            "depth" => Self::Depth,
             other => anyhow::bail!("unknown export format `{other}` ({FORMAT_NAMES})"),
         })
     }
@@ -99,4 +104,15 @@ pub fn parse_formats(list: &str) -> Result<Vec<ExportFormat>> {
     }
     anyhow::ensure!(!out.is_empty(), "--export needs at least one format");
     Ok(out)
+}
+
+/// `depth/<name>.npy` for a view's depth map `depth` ([H, W] values, row-major), written atomically; `scale`
+/// multiplies it (a streamed chunk's similarity scale).
+pub fn depth_npy(dir: &Path, name: &str, depth: &[f32], height: usize, width: usize, scale: f64) -> Result<PathBuf> {
+    let values: Vec<f32> = depth.iter().map(|d| (*d as f64 * scale) as f32).collect();
+    let t = candle_core::Tensor::from_vec(values, (height, width), &candle_core::Device::Cpu)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let path = dir.join(format!("{name}.npy"));
+    write_atomically(&path, |tmp| Ok(t.write_npy(tmp)?))?;
+    Ok(path)
 }

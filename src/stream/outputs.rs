@@ -29,6 +29,8 @@ pub struct StreamOutputs {
     /// formats are column-ordered, so they hold every Gaussian in memory at the end)
     pub spz: bool,
     pub splat: bool,
+    /// `depth/<frame>.npy`: each frame's depth from its owner chunk, times that chunk's scale (world units)
+    pub depth: bool,
     pub max_points: usize,
 }
 
@@ -132,13 +134,21 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
         write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
         written.push(p);
     }
-    if what.points || what.gaussians || what.spz || what.splat {
+    if what.points || what.gaussians || what.spz || what.splat || what.depth {
         let transforms = result.transforms();
         let mut cloud = None;
         let mut writer = if what.gaussians || what.spz || what.splat { Some(GaussianPlyWriter::create(&out.join("gaussians.ply"))?) } else { None };
         for (c, r) in result.chunks.iter().enumerate() {
             let pred = store.load(&format!("chunk_{c:04}"), r.clone().map(|f| names[f].clone()).collect())?;
             let frames = owned(result, c);
+            if what.depth {
+                let (h, w) = (pred.height, pred.width);
+                let depth = pred.depth.flatten_all()?.to_vec1::<f32>()?;
+                for &j in &frames {
+                    let d = &depth[j * h * w..(j + 1) * h * w];
+                    written.push(crate::export::depth_npy(&out.join("depth"), &names[r.start + j], d, h, w, transforms[c].scale)?);
+                }
+            }
             if what.points {
                 add_points(&mut cloud, &pred, &frames, &transforms[c], what.max_points)?;
             }

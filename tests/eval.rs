@@ -18,7 +18,10 @@ use nodrift3r::eval::image_metrics::ImageEvaluator;
 use nodrift3r::eval::pose_metrics::{PairError, PoseMetrics, ALL_PAIRS_THRESHOLDS, FIRST_VIEW_THRESHOLDS};
 use nodrift3r::eval::refine::{refine_pose, RefineOptions};
 use nodrift3r::geometry::umeyama::Sim3;
-use nodrift3r::prediction_source::GroundTruthReplay;
+use nodrift3r::prediction_source::{GroundTruthReplay, ViewPredictor};
+use nodrift3r::stream::plan::ChunkShape;
+use nodrift3r::stream::predictor::{ChunkModel, StreamedEngine};
+use nodrift3r::stream::source::ReplayFaults;
 use nodrift3r::preprocess::ResizeMethod;
 use nodrift3r::train::render_op::{pack_gaussians, Intrinsics, RasterBackend, SplatRenderer};
 
@@ -189,7 +192,7 @@ impl KnownScene {
 
     /// `replay` scored as `eval --views 4 --targets 2 --res 56 --target-cameras aligned --renderer cpu --no-lpips`
     /// scores a model (56x42 frames at --res 56: no resize, so the replay renders at the frames' own size).
-    fn evaluate(&self, replay: &GroundTruthReplay) -> SceneResult {
+    fn evaluate(&self, replay: &dyn ViewPredictor) -> SceneResult {
         let cfg = EvalConfig {
             models: vec![],
             views: vec![VIEWS],
@@ -202,6 +205,7 @@ impl KnownScene {
             backend: RasterBackend::CpuF32,
             out: self.dir.join("out"),
             seed: 0,
+            stream: None,
         };
         let r = evaluate_scene(&cfg, replay, "replay", &self.scene, VIEWS, &ImageEvaluator::without_lpips()).unwrap();
         assert_eq!((r.context.as_slice(), r.targets.as_slice()), (&CONTEXT[..], &TARGETS[..]));
@@ -225,8 +229,8 @@ impl Drop for KnownScene {
 
 /// Every pair and view error is that of a pose with itself: all-pairs AUC exactly 1 (every error in the first 1°
 /// bin), first-view AUC 1 up to the curve rising at ≈ 0 instead of 0 (at most 2·SAME_POSE_DEG/τ, see the
-/// turned-camera test), and ATE 0 at scale `ate_scale`.
-fn assert_poses_exact(pose: &PoseMetrics, ate_scale: f64) {
+/// turned-camera test), and ATE 0 (at scale `ate_scale` when given).
+fn assert_poses_exact(pose: &PoseMetrics, ate_scale: Option<f64>) {
     let worst = pose.pairs.iter().chain(&pose.first_view.errors).map(PairError::max_deg).fold(0.0, f64::max);
     assert!(worst < SAME_POSE_DEG, "largest pose error {worst:e} deg");
     assert_eq!(pose.all_pairs_auc.len(), ALL_PAIRS_THRESHOLDS.len());
@@ -238,7 +242,7 @@ fn assert_poses_exact(pose: &PoseMetrics, ate_scale: f64) {
         assert!((auc - 1.0).abs() <= 2.0 * SAME_POSE_DEG / t, "first-view AUC@{t}: {auc}");
     }
     let ate = pose.ate.as_ref().expect("4 non-collinear centres");
-    assert!(ate.rmse < 1e-6 && (ate.sim3.scale - ate_scale).abs() < 1e-9, "ATE {:e} at scale {}", ate.rmse, ate.sim3.scale);
+    assert!(ate.rmse < 1e-6 && ate_scale.is_none_or(|s| (ate.sim3.scale - s).abs() < 1e-9), "ATE {:e} at scale {}", ate.rmse, ate.sim3.scale);
 }
 
 /// The targets, rendered from the cameras the alignment found, match their frames: PSNR >= 40 dB (the frames are
@@ -278,7 +282,7 @@ fn moved_camera(w2c: &Matrix4<f64>, sim: &Sim3) -> Matrix4<f64> {
 fn the_truth_as_prediction_scores_perfectly() {
     let k = KnownScene::new("truth");
     let r = k.evaluate(&k.truth());
-    assert_poses_exact(&r.pose, 1.0);
+    assert_poses_exact(&r.pose, Some(1.0));
     assert_cameras_close(&r.target_cameras, &k.true_targets(), 1e-9);
     assert_targets_render_truth(&r);
     // the replay's depth is the render `generate` stored, sampled at the same size
@@ -364,8 +368,29 @@ fn the_target_alignment_undoes_a_similarity_of_the_world() {
     let moved: Vec<Matrix4<f64>> = k.true_targets().iter().map(|w2c| moved_camera(w2c, &sim)).collect();
     assert_cameras_close(&r.target_cameras, &moved, 1e-6);
     assert_targets_render_truth(&r);
-    assert_poses_exact(&r.pose, 1.0 / sim.scale);
+    assert_poses_exact(&r.pose, Some(1.0 / sim.scale));
     // depth is compared after per-view median scaling: the frame's scale drops out (unscaled, AbsRel would be 0.7)
     let d = r.depth.expect("the synthetic scene has true depth");
     assert!(d.abs_rel < 1e-3, "{d:?}");
+}
+
+/// `eval --chunk`: the context views streamed in chunks (here 3 views sharing 2 with the next), each chunk in a
+/// random similarity frame of its own (the ground truth replayed behind the network's interface), stitched and
+/// scored by the same code path: the pose metrics are those of the truth itself, whatever the stitched world's
+/// scale.
+#[test]
+fn streamed_context_views_of_the_exact_truth_score_perfectly() {
+    let k = KnownScene::new("streamed");
+    let streamed = StreamedEngine {
+        model: ChunkModel::Replay { faults: ReplayFaults::default(), seed: 3 },
+        shape: ChunkShape { chunk: 3, overlap: 2 },
+        work: k.dir.join("stream"),
+        descriptors: None,
+    };
+    let r = k.evaluate(&streamed);
+    assert_poses_exact(&r.pose, None);
+    assert!((r.pose.ate.as_ref().unwrap().sim3.scale - 1.0).abs() > 1e-3, "the chunks' random frames were not in play");
+    // two chunks were predicted and stitched
+    let work = std::fs::read_dir(k.dir.join("stream")).unwrap().next().unwrap().unwrap().path();
+    assert!(work.join("chunk_0001.safetensors").is_file() && !work.join("chunk_0002.safetensors").exists());
 }

@@ -71,6 +71,7 @@ fn eval_target_psnr(train: &FinetuneConfig, models: &[&Path], clips: &[Scene], o
         backend: RasterBackend::CpuF32,
         out: out.to_path_buf(),
         seed: 0,
+        stream: None,
     };
     let results = nodrift3r::eval::benchmark::run(&cfg, clips, ComputeDevice::Cpu).unwrap();
     results.iter().map(|r| summarise(&r.by_views[&2]).psnr.expect("an RGC model renders the targets")).collect()

@@ -80,6 +80,9 @@ pub struct EvalConfig {
     pub backend: RasterBackend,
     pub out: PathBuf,
     pub seed: u64,
+    /// stream the context views in chunks (`eval --chunk/--overlap`): a view count above the chunk size is
+    /// reconstructed chunk by chunk and stitched, loop-closed when DINOv2-S is at hand
+    pub stream: Option<crate::stream::plan::ChunkShape>,
 }
 
 /// Context and target frame indices of a scene of `n` frames at `views` views (see the module docs).
@@ -264,6 +267,22 @@ pub fn run(cfg: &EvalConfig, scenes: &[Scene], device: ComputeDevice) -> Result<
     let labels = model_labels(&cfg.models);
     for (spec, label) in cfg.models.iter().zip(&labels) {
         let engine = Engine::load(spec, device.clone())?;
+        let descriptors = match cfg.stream {
+            Some(_) => crate::stream::loop_descriptors(Default::default(), &engine.device)
+                .map_err(|e| eprintln!("warning: streamed eval without loop closure: {e:#}"))
+                .ok(),
+            None => None,
+        };
+        let streamed = cfg.stream.map(|shape| crate::stream::predictor::StreamedEngine {
+            model: crate::stream::predictor::ChunkModel::Network(&engine),
+            shape,
+            work: cfg.out.join("stream").join(safe(label)),
+            descriptors: descriptors.as_ref().map(|d| d as &dyn crate::stream::descriptors::FrameDescriptors),
+        });
+        let source: &dyn ViewPredictor = match &streamed {
+            Some(s) => s,
+            None => &engine,
+        };
         let mut by_views = BTreeMap::new();
         for &v in &cfg.views {
             let mut rows = Vec::new();
@@ -272,7 +291,7 @@ pub fn run(cfg: &EvalConfig, scenes: &[Scene], device: ComputeDevice) -> Result<
                     eprintln!("note: scene `{}` has {} frames, skipped at {v} views", s.name, s.frames.len());
                     continue;
                 }
-                let r = evaluate_scene(cfg, &engine, label, s, v, &evaluator)
+                let r = evaluate_scene(cfg, source, label, s, v, &evaluator)
                     .with_context(|| format!("evaluating {label} on scene `{}` at {v} views", s.name))?;
                 eprintln!("{label} | {v} views | {}: {}", s.name, summary_line(&r));
                 rows.push(r);

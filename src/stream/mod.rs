@@ -8,6 +8,7 @@
 //! - [`pose_graph`]: the Sim(3) pose graph over chunks that loop links close
 //! - [`stitch`]: the run itself; [`merge`], [`outputs`]: the sequence-wide files
 //! - [`bench`]: `bench --stream`, stitching measured against exact truth
+//! - [`predictor`]: a streamed reconstruction behind `eval`'s prediction interface (`eval --chunk`)
 
 pub mod align;
 pub mod bench;
@@ -16,6 +17,7 @@ pub mod merge;
 pub mod outputs;
 pub mod plan;
 pub mod pose_graph;
+pub mod predictor;
 pub mod retrieval;
 pub mod source;
 pub mod stitch;
@@ -154,7 +156,7 @@ pub fn summary(result: &StreamResult) -> String {
 }
 
 /// DINOv2-S descriptors, or why loop closure is off.
-fn loop_descriptors(kind: Descriptor, device: &candle_core::Device) -> Result<Dinov2Descriptors> {
+pub fn loop_descriptors(kind: Descriptor, device: &candle_core::Device) -> Result<Dinov2Descriptors> {
     let files = resolve_dinov2(None)?;
     Ok(Dinov2Descriptors { model: Dinov2::from_hf(&files, device)?, kind })
 }

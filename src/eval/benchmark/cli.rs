@@ -49,6 +49,13 @@ pub struct EvalArgs {
     device: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Reconstruct the context views in chunks of N frames, stitched and loop-closed as `reconstruct --chunk`
+    /// does, to measure drift on streamed reconstructions (view counts up to N stay one pass).
+    #[arg(long)]
+    chunk: Option<usize>,
+    /// With --chunk: frames neighbouring chunks share (default: half the chunk).
+    #[arg(long, requires = "chunk")]
+    overlap: Option<usize>,
 }
 
 /// Runs `nodrift3r eval`.
@@ -73,6 +80,14 @@ pub fn run(a: EvalArgs) -> Result<()> {
         backend: crate::train::finetune::make_renderer(a.renderer.parse()?, &device.candle()?, a.render_adapter.as_deref())?,
         out: a.output,
         seed: a.seed,
+        stream: match a.chunk {
+            Some(chunk) => {
+                let shape = crate::stream::plan::ChunkShape { chunk, overlap: a.overlap.unwrap_or(chunk / 2) };
+                shape.validate()?;
+                Some(shape)
+            }
+            None => None,
+        },
     };
     let scenes = crate::data::dataset::load_dataset(&a.data)?;
     crate::data::dataset::validate(&scenes, *views.iter().min().unwrap())?;

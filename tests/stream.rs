@@ -275,7 +275,7 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
     let mut c = bin();
     c.arg("reconstruct").arg(&images).arg("--model").arg(tiny_model()).arg("-o").arg(&out);
     c.args(["--process-res", "42", "--threads", "2", "--chunk", "12", "--overlap", "4", "--no-loop-closure"]);
-    c.args(["--export", "cameras,points,gs_ply,spz,splat,depth", "--max-points", "300"]);
+    c.args(["--export", "cameras,points,gs_ply,spz,splat,depth,transforms", "--max-points", "300"]);
     let o = c.output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let g = splat_wgpu::ply::read_ply(&out.join("gaussians.ply")).unwrap();
@@ -295,6 +295,19 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
         assert_eq!(d.dims(), [cam["height"].as_u64().unwrap() as usize, cam["width"].as_u64().unwrap() as usize]);
     }
     assert_eq!(std::fs::read_dir(out.join("depth")).unwrap().count(), 30);
+    // transforms/ reads back through the dataset readers as the same 30 cameras, with their processed images
+    let back = load_dataset(&[out.join("transforms")]).unwrap().remove(0).frames;
+    assert_eq!(back.len(), 30);
+    for (f, cam) in back.iter().zip(cams["cameras"].as_array().unwrap()) {
+        assert_eq!(f.name, cam["name"].as_str().unwrap());
+        for r in 0..4 {
+            for k in 0..4 {
+                assert!((f.w2c[(r, k)] - cam["w2c"][r][k].as_f64().unwrap()).abs() < 1e-9, "{}", f.name);
+            }
+        }
+        assert_eq!((f.width, f.height), (42, 28));
+    }
+    assert!(out.join("transforms/sparse_pc.ply").is_file());
     let ply = std::fs::read(out.join("points.ply")).unwrap();
     let header = String::from_utf8_lossy(&ply[..200]).to_string();
     let count: usize = header.split("element vertex ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap();

@@ -35,7 +35,8 @@ pub const MIN_TRACK_LENGTH: usize = 2;
 /// Files to write, paths relative to the output folder.
 pub type Payload = Vec<(PathBuf, Vec<u8>)>;
 
-fn image_name(c: &CameraRecord) -> String {
+/// A view's image file name in the `colmap/` and `transforms/` folders.
+pub fn image_name(c: &CameraRecord) -> String {
     format!("{}.png", c.name)
 }
 

@@ -85,12 +85,12 @@ pub struct StreamRequest {
 pub fn stream_outputs(formats: &[ExportFormat], max_points: usize) -> Result<StreamOutputs> {
     let unsupported: Vec<&str> = formats
         .iter()
-        .filter(|f| !matches!(f, ExportFormat::Cameras | ExportFormat::Points | ExportFormat::Gaussians | ExportFormat::Spz | ExportFormat::Splat | ExportFormat::Depth))
+        .filter(|f| !matches!(f, ExportFormat::Cameras | ExportFormat::Points | ExportFormat::Gaussians | ExportFormat::Spz | ExportFormat::Splat | ExportFormat::Depth | ExportFormat::Transforms))
         .map(|f| f.name())
         .collect();
     if !unsupported.is_empty() {
         bail!(
-            "a streamed run writes cameras, points, gs_ply, spz, splat and depth for the whole sequence; drop {} from --export \
+            "a streamed run writes cameras, points, gs_ply, spz, splat, depth and transforms for the whole sequence; drop {} from --export \
              (single-pass runs, up to --chunk frames, write every format)",
             unsupported.join(", ")
         );
@@ -102,6 +102,7 @@ pub fn stream_outputs(formats: &[ExportFormat], max_points: usize) -> Result<Str
         spz: formats.contains(&ExportFormat::Spz),
         splat: formats.contains(&ExportFormat::Splat),
         depth: formats.contains(&ExportFormat::Depth),
+        transforms: formats.contains(&ExportFormat::Transforms),
         max_points,
     })
 }

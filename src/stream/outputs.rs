@@ -1,6 +1,7 @@
 //! What a streamed run writes for the whole sequence: `cameras.json` (every frame, in the world frame of the first
 //! chunk, loop-closed when loops were accepted), `points.ply` (voxel-downsampled, at most `max_points`),
-//! `gaussians.ply` for models with Gaussians (each frame's from the chunk that owns it), and `stream.json` (chunks,
+//! `gaussians.ply` for models with Gaussians (each frame's from the chunk that owns it), `transforms/` (nerfstudio),
+//! and `stream.json` (chunks,
 //! links with their residuals, loops found and accepted). The points and Gaussians come from a second pass over the
 //! chunk files, one chunk in memory at a time.
 
@@ -17,6 +18,8 @@ use crate::atomic_file::write_atomically;
 use crate::export::cameras::{CameraFile, CameraRecord};
 use crate::export::gaussians::selected_indices;
 use crate::export::points::{conf_threshold, points_ply_bytes, ColoredPoints, PointsOptions};
+use crate::export::posed_scene::image_name;
+use crate::export::scene_files::transforms_json;
 use crate::prediction::Prediction;
 
 /// Which sequence-wide files to write.
@@ -31,6 +34,9 @@ pub struct StreamOutputs {
     pub splat: bool,
     /// `depth/<frame>.npy`: each frame's depth from its owner chunk, times that chunk's scale (world units)
     pub depth: bool,
+    /// `transforms/`: every frame's processed image, nerfstudio `transforms.json` and the merged cloud as
+    /// `sparse_pc.ply`
+    pub transforms: bool,
     pub max_points: usize,
 }
 
@@ -134,13 +140,23 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
         write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
         written.push(p);
     }
-    if what.points || what.gaussians || what.spz || what.splat || what.depth {
+    let transforms_dir = out.join("transforms");
+    let cameras = camera_file(result, names).cameras;
+    if what.points || what.gaussians || what.spz || what.splat || what.depth || what.transforms {
         let transforms = result.transforms();
         let mut cloud = None;
         let mut writer = if what.gaussians || what.spz || what.splat { Some(GaussianPlyWriter::create(&out.join("gaussians.ply"))?) } else { None };
         for (c, r) in result.chunks.iter().enumerate() {
             let pred = store.load(&format!("chunk_{c:04}"), r.clone().map(|f| names[f].clone()).collect())?;
             let frames = owned(result, c);
+            if what.transforms {
+                for &j in &frames {
+                    let cam = &cameras[r.start + j];
+                    let path = transforms_dir.join("images").join(image_name(cam));
+                    std::fs::create_dir_all(path.parent().unwrap()).with_context(|| format!("cannot create {}", transforms_dir.display()))?;
+                    write_atomically(&path, |tmp| Ok(pred.images[j].save_with_format(tmp, image::ImageFormat::Png)?))?;
+                }
+            }
             if what.depth {
                 let (h, w) = (pred.height, pred.width);
                 let depth = pred.depth.flatten_all()?.to_vec1::<f32>()?;
@@ -149,18 +165,28 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
                     written.push(crate::export::depth_npy(&out.join("depth"), &names[r.start + j], d, h, w, transforms[c].scale)?);
                 }
             }
-            if what.points {
+            if what.points || what.transforms {
                 add_points(&mut cloud, &pred, &frames, &transforms[c], what.max_points)?;
             }
             if let Some(w) = writer.as_mut() {
                 add_gaussians(w, &pred, &frames, &transforms[c]).with_context(|| format!("chunk {c}: `gs_ply` needs a model with Gaussians"))?;
             }
         }
-        if let Some(cloud) = cloud.filter(|_| what.points) {
+        if let Some(cloud) = cloud {
             let (xyz, rgb) = cloud.points();
             let bytes = points_ply_bytes(&ColoredPoints { xyz, rgb, pixel: Vec::new() });
-            let p = out.join("points.ply");
-            write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
+            for (on, p) in [(what.points, out.join("points.ply")), (what.transforms, transforms_dir.join("sparse_pc.ply"))] {
+                if on {
+                    write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
+                    written.push(p);
+                }
+            }
+        }
+        if what.transforms {
+            const PLY: &str = "sparse_pc.ply";
+            let json = transforms_json(&cameras, |c| format!("images/{}", image_name(c)), 1.0, Some(PLY))?;
+            let p = transforms_dir.join("transforms.json");
+            write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &json)?))?;
             written.push(p);
         }
         if let Some(w) = writer {

@@ -45,17 +45,24 @@ impl ViewPredictor for Engine {
     /// The network on the views' image files (named by their stems), the first view as the reference; Gaussians
     /// when the model has a Gaussian head or is an RGC model.
     fn predict(&self, request: &ViewRequest<'_>) -> Result<Prediction> {
-        let cfg = self.model.main_net().config();
-        let opts = ReconstructOptions {
-            process_res: request.process_res,
-            method: request.method,
+        let paths: Vec<PathBuf> = request.frames.iter().map(|f| f.image.clone()).collect();
+        Ok(self.reconstruct_files(&paths, None, &request.reconstruct_options(self))?.prediction)
+    }
+}
+
+impl ViewRequest<'_> {
+    /// How the views are run through `engine`'s model: at the request's size and seed, the first view as the
+    /// reference, with Gaussians when the model has a Gaussian head or is an RGC model.
+    pub fn reconstruct_options(&self, engine: &Engine) -> ReconstructOptions {
+        let cfg = engine.model.main_net().config();
+        ReconstructOptions {
+            process_res: self.process_res,
+            method: self.method,
             strategy: RefViewStrategy::First,
             infer_gs: cfg.gs_head.is_some() || cfg.rgc.is_some(),
-            seed: request.seed,
+            seed: self.seed,
             ..Default::default()
-        };
-        let paths: Vec<PathBuf> = request.frames.iter().map(|f| f.image.clone()).collect();
-        Ok(self.reconstruct_files(&paths, None, &opts)?.prediction)
+        }
     }
 }
 

@@ -15,8 +15,7 @@ use super::plan::ChunkShape;
 use super::source::{ChunkSource, NetworkChunks, ReplayChunks, ReplayFaults};
 use super::stitch::{stream, StreamOptions};
 use super::store::ChunkStore;
-use crate::model::ref_view::RefViewStrategy;
-use crate::pipeline::{Engine, ReconstructOptions};
+use crate::pipeline::Engine;
 use crate::prediction::{Gaussians, Prediction};
 use crate::prediction_source::{ViewPredictor, ViewRequest};
 
@@ -40,15 +39,7 @@ impl ViewPredictor for StreamedEngine<'_> {
         let names: Vec<String> = request.frames.iter().map(|f| f.name.clone()).collect();
         let (source, is_metric): (Box<dyn ChunkSource + '_>, bool) = match &self.model {
             ChunkModel::Network(engine) => {
-                let cfg = engine.model.main_net().config();
-                let options = ReconstructOptions {
-                    process_res: request.process_res,
-                    method: request.method,
-                    strategy: RefViewStrategy::First,
-                    infer_gs: cfg.gs_head.is_some() || cfg.rgc.is_some(),
-                    seed: request.seed,
-                    ..Default::default()
-                };
+                let options = request.reconstruct_options(engine);
                 (Box::new(NetworkChunks { engine, paths: paths.clone(), names: names.clone(), options }), engine.model.is_metric())
             }
             ChunkModel::Replay { faults, seed } => (Box::new(ReplayChunks { frames: request.frames.to_vec(), faults: *faults, seed: *seed }), false),

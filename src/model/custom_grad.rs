@@ -158,6 +158,24 @@ mod tests {
         assert_eq!(out.to_vec2::<f32>().unwrap(), [[1.0, 3.0], [2.0, 4.0]]);
         let g = out.sum_all().unwrap().backward().unwrap();
         assert_eq!(g.get(z.as_tensor()).unwrap().to_vec2::<f32>().unwrap(), [[3.0, 3.0], [3.0, 3.0]]);
-        assert!(super::super::dispatch::counts_of(super::super::dispatch::PathKind::Generic).contains_key("test-product"));
+        // three inputs: value a + b·c with the backward (g, c·g, b·g)
+        let c = Var::from_tensor(&Tensor::new(&[7f64, 8.0, 9.0], &dev).unwrap()).unwrap();
+        let value = (x.as_tensor() + (y.as_tensor() * c.as_tensor()).unwrap()).unwrap().detach();
+        let out = with_backward3(
+            "test-fma",
+            x.as_tensor(),
+            y.as_tensor(),
+            c.as_tensor(),
+            value,
+            Box::new(|_, b, c, g| Ok((Some(g.clone()), Some((c * g)?), Some((b * g)?)))),
+        )
+        .unwrap();
+        assert_eq!(out.to_vec1::<f64>().unwrap(), [29.0, 42.0, 57.0]);
+        let g = out.sum_all().unwrap().backward().unwrap();
+        assert_eq!(g.get(x.as_tensor()).unwrap().to_vec1::<f64>().unwrap(), [1.0, 1.0, 1.0]);
+        assert_eq!(g.get(y.as_tensor()).unwrap().to_vec1::<f64>().unwrap(), [7.0, 8.0, 9.0]);
+        assert_eq!(g.get(c.as_tensor()).unwrap().to_vec1::<f64>().unwrap(), [4.0, 5.0, 6.0]);
+        let counted = super::super::dispatch::counts_of(super::super::dispatch::PathKind::Generic);
+        assert!(["test-product", "test-copy", "test-fma"].iter().all(|k| counted.contains_key(*k)), "{counted:?}");
     }
 }

@@ -15,7 +15,8 @@ use serde_json::{json, Value};
 use super::descriptors::FrameDescriptors;
 use super::plan::ChunkShape;
 use super::source::{ChunkSource, ReplayChunks, ReplayFaults};
-use super::stitch::{stream, to4, StreamOptions, StreamResult};
+use super::stitch::{stream, StreamOptions, StreamResult};
+use crate::geometry::rotation::{affine_inverse, to_homogeneous};
 use crate::atomic_file::write_atomically;
 use crate::eval::pose_metrics::{all_pairs_auc, ate, camera_centre};
 use crate::geometry::umeyama::umeyama_alignment;
@@ -41,7 +42,7 @@ pub fn trajectory_errors(pred: &[Matrix4<f64>], truth: &[Matrix4<f64>]) -> Resul
     let (mut rot, mut trans) = (0.0, 0.0);
     for i in 1..pred.len() {
         // relative motion i-1 -> i in the camera frame of i-1: w2c_i · c2w_{i-1}
-        let rel = |m: &[Matrix4<f64>]| m[i] * super::stitch::affine_inverse(&m[i - 1]);
+        let rel = |m: &[Matrix4<f64>]| m[i] * affine_inverse(&m[i - 1]);
         let (rp, rt) = (rel(pred), rel(truth));
         let dr = rp.fixed_view::<3, 3>(0, 0) * rt.fixed_view::<3, 3>(0, 0).transpose();
         rot += (((dr.trace() - 1.0) / 2.0).clamp(-1.0, 1.0)).acos().to_degrees();
@@ -136,7 +137,7 @@ pub fn bench_stream(replay: &ReplayChunks, work: &Path, opts: &StreamBenchOption
     };
     let single = if n <= opts.single_pass_max {
         let p = replay.predict(&(0..n).collect::<Vec<_>>())?;
-        Some(p.extrinsics.unwrap().iter().map(to4).collect::<Vec<_>>())
+        Some(p.extrinsics.unwrap().iter().map(to_homogeneous).collect::<Vec<_>>())
     } else {
         None
     };

@@ -13,6 +13,7 @@ use serde_json::json;
 use super::align::Sim3;
 use super::merge::{GaussianPlyWriter, Splat, SplatTransform, VoxelCloud};
 use super::stitch::StreamResult;
+use super::stitch::chunk_name;
 use super::store::ChunkStore;
 use crate::atomic_file::write_atomically;
 use crate::export::cameras::{CameraFile, CameraRecord};
@@ -147,7 +148,7 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
         let mut cloud = None;
         let mut writer = if what.gaussians || what.spz || what.splat { Some(GaussianPlyWriter::create(&out.join("gaussians.ply"))?) } else { None };
         for (c, r) in result.chunks.iter().enumerate() {
-            let pred = store.load(&format!("chunk_{c:04}"), r.clone().map(|f| names[f].clone()).collect())?;
+            let pred = store.load(&chunk_name(c), r.clone().map(|f| names[f].clone()).collect())?;
             let frames = owned(result, c);
             if what.transforms {
                 for &j in &frames {

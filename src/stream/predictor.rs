@@ -14,6 +14,7 @@ use super::merge::SplatTransform;
 use super::plan::ChunkShape;
 use super::source::{ChunkSource, NetworkChunks, ReplayChunks, ReplayFaults};
 use super::stitch::{stream, StreamOptions};
+use super::stitch::chunk_name;
 use super::store::ChunkStore;
 use crate::pipeline::Engine;
 use crate::prediction::{Gaussians, Prediction};
@@ -66,7 +67,7 @@ impl ViewPredictor for StreamedEngine<'_> {
         let mut splats: Vec<Vec<f32>> = vec![Vec::new(); 5];
         let mut sh_k = 0;
         for (c, r) in result.chunks.iter().enumerate() {
-            let pred = store.load(&format!("chunk_{c:04}"), r.clone().map(|f| names[f].clone()).collect())?;
+            let pred = store.load(&chunk_name(c), r.clone().map(|f| names[f].clone()).collect())?;
             let t = &transforms[c];
             let (d, cf) = (pred.depth.flatten_all()?.to_vec1::<f32>()?, pred.conf.flatten_all()?.to_vec1::<f32>()?);
             let g = pred.gaussians.as_ref().map(|g| -> Result<_> {

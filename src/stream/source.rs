@@ -15,6 +15,7 @@ use rand_distr::{Distribution, StandardNormal};
 use super::align::Sim3;
 use crate::data::synthetic::exact_depth;
 use crate::data::Frame;
+use crate::eval::pose_metrics::camera_centre;
 use crate::pipeline::{Engine, ReconstructOptions};
 use crate::prediction::Prediction;
 
@@ -107,11 +108,6 @@ fn random_rotation(rng: &mut StdRng, sigma_deg: f64) -> Matrix3<f64> {
     *Rotation3::new(v).matrix()
 }
 
-fn centre_of(w2c: &Matrix3x4<f64>) -> Vector3<f64> {
-    let r = w2c.fixed_view::<3, 3>(0, 0);
-    -(r.transpose() * w2c.fixed_view::<3, 1>(0, 3))
-}
-
 fn w2c_of(c2w_rotation: &Matrix3<f64>, centre: &Vector3<f64>) -> Matrix3x4<f64> {
     let r = c2w_rotation.transpose();
     let mut out = Matrix3x4::zeros();
@@ -143,12 +139,12 @@ impl ChunkSource for ReplayChunks {
             let truth = &self.frames[f];
             if j == 0 || f != frames[j - 1] + 1 {
                 run_start = j;
-                first_centre = centre_of(&truth.w2c.fixed_view::<3, 4>(0, 0).into_owned());
+                first_centre = camera_centre(&truth.w2c);
             }
             let j = j - run_start;
             ensure!(truth.width == w && truth.height == h, "frame `{}` is {}x{}, the others {w}x{h}", truth.name, truth.width, truth.height);
             let w2c = truth.w2c.fixed_view::<3, 4>(0, 0).into_owned();
-            let (mut rotation, mut centre) = (w2c.fixed_view::<3, 3>(0, 0).transpose(), centre_of(&w2c));
+            let (mut rotation, mut centre) = (w2c.fixed_view::<3, 3>(0, 0).transpose(), camera_centre(&truth.w2c));
             // the chunk bends: a rotation about the vertical through its first camera, growing along the chunk
             let bend = *Rotation3::from_axis_angle(&up, (self.faults.drift_deg * j as f64).to_radians()).matrix();
             centre = first_centre + bend * (centre - first_centre);

@@ -27,6 +27,7 @@ use super::retrieval::{centre_descriptors, find_loops, loop_chunk_frames, loop_w
 use super::source::ChunkSource;
 use super::store::{ChunkStore, Manifest};
 use crate::geometry::extrinsics::depth_to_world_points;
+use crate::geometry::rotation::{affine_inverse, to_homogeneous};
 use crate::prediction::Prediction;
 
 /// How a streamed run stitches its chunks.
@@ -128,30 +129,15 @@ impl StreamResult {
             .iter()
             .zip(&self.owners)
             .map(|((w2c, _), &c)| {
-                let c2w = affine_inverse(&to4(w2c));
+                let c2w = affine_inverse(&to_homogeneous(w2c));
                 affine_inverse(&transforms[c].apply_to_c2w(&c2w))
             })
             .collect()
     }
 }
 
-pub fn to4(e: &Matrix3x4<f64>) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    m.fixed_view_mut::<3, 4>(0, 0).copy_from(e);
-    m
-}
-
-/// The inverse of a rigid [R | t] 4x4 (R orthonormal).
-pub fn affine_inverse(m: &Matrix4<f64>) -> Matrix4<f64> {
-    let r = m.fixed_view::<3, 3>(0, 0).transpose();
-    let t = -(r * m.fixed_view::<3, 1>(0, 3));
-    let mut out = Matrix4::identity();
-    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-    out.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-    out
-}
-
-fn chunk_name(c: usize) -> String {
+/// The work-folder name of chunk `c`.
+pub fn chunk_name(c: usize) -> String {
     format!("chunk_{c:04}")
 }
 
@@ -224,8 +210,8 @@ fn align_on_frames(
         Err(why) => {
             // the shared frames' cameras: the first one's pose fixes rotation and position, the depth medians the scale
             let f = frames[0];
-            let ca = affine_inverse(&to4(&a.extrinsics.as_ref().unwrap()[a_index(f)]));
-            let cb = affine_inverse(&to4(&b.extrinsics.as_ref().unwrap()[b_index(f)]));
+            let ca = affine_inverse(&to_homogeneous(&a.extrinsics.as_ref().unwrap()[a_index(f)]));
+            let cb = affine_inverse(&to_homogeneous(&b.extrinsics.as_ref().unwrap()[b_index(f)]));
             let median = |p: &Prediction, j: usize| -> Result<f64> {
                 let mut d: Vec<f32> = p.depth.get(j)?.flatten_all()?.to_vec1::<f32>()?.into_iter().filter(|x| x.is_finite() && *x > 0.0).collect();
                 ensure!(!d.is_empty(), "frame {f} has no valid depth");

@@ -11,6 +11,10 @@ import argparse
 import resource
 import time
 
+from reference_env import require_pinned_torch
+
+require_pinned_torch()  # before the first torch import: names the pin instead of an import error
+
 import torch
 
 from depth_anything_3.api import DepthAnything3

@@ -22,6 +22,10 @@ import sys
 import tempfile
 
 import numpy as np
+from reference_env import require_pinned_torch
+
+require_pinned_torch()  # before the first torch import: names the pin instead of an import error
+
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))

@@ -23,6 +23,10 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from reference_env import require_pinned_torch
+
+require_pinned_torch()  # before the first torch import: names the pin instead of an import error
+
 import torch
 import trimesh
 from plyfile import PlyData

@@ -11,6 +11,10 @@ import os
 import sys
 
 import numpy as np
+from reference_env import require_pinned_torch
+
+require_pinned_torch()  # before the first torch import: names the pin instead of an import error
+
 import torch
 from safetensors.numpy import save_file
 

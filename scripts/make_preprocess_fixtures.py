@@ -21,6 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import skimage
+from reference_env import require_pinned_torch
+
+require_pinned_torch()  # before the first torch import: names the pin instead of an import error
+
 import torch
 from PIL import Image
 from safetensors.numpy import save_file

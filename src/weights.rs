@@ -122,9 +122,17 @@ impl Storage {
             Self::Buffer(st) => st.get(name),
         }
     }
+    /// The tensor `name` on `dev`. From a mapped file, the tensor is a copy (candle's CPU storage owns its buffer,
+    /// so it cannot alias the map), and the file's pages it was read from are let go at once: left resident, they
+    /// would count as a second copy of every weight until the model is built (a 5.4 GB DA3-GIANT peaked at twice
+    /// its size). The pages are clean and the map read-only, so a later read just faults them in again.
     fn load(&self, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
         match self {
-            Self::Mapped(st) => st.load(name, dev),
+            Self::Mapped(st) => {
+                let t = st.load(name, dev)?;
+                release_pages(st.get(name)?.data());
+                Ok(t)
+            }
             Self::Buffer(st) => st.load(name, dev),
         }
     }
@@ -134,6 +142,24 @@ impl Storage {
             Self::Buffer(st) => st.tensors(),
         }
     }
+}
+
+/// Drops the resident pages under `bytes`, a slice of a read-only file map (rounded out to whole pages: a
+/// neighbouring tensor sharing an edge page reads it back from the file).
+fn release_pages(bytes: &[u8]) {
+    #[cfg(unix)]
+    {
+        // SAFETY: sysconf has no preconditions; madvise only changes residency of pages inside a live read-only
+        // file map (the slice borrows it), whose contents stay the file's.
+        let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(1) as usize;
+        let start = bytes.as_ptr() as usize / page * page;
+        let end = (bytes.as_ptr() as usize + bytes.len()).div_ceil(page) * page;
+        if end > start {
+            unsafe { libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_DONTNEED) };
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = bytes;
 }
 
 /// Strict safetensors backend that records what the network consumed.
@@ -437,5 +463,50 @@ mod trainable_tests {
         let g = (a.sum_all().unwrap() + b.sum_all().unwrap()).unwrap().backward().unwrap();
         let var = vars.get("head.scratch.output_conv2_aux.0.2.weight").unwrap();
         assert_eq!(g.get(var.as_tensor()).unwrap().to_vec1::<f64>().unwrap(), vec![2.0; 4]);
+    }
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod mapped_tests {
+    use super::*;
+
+    /// Resident kilobytes of `file`'s maps in this process (`/proc/self/smaps`).
+    fn resident_kib(file: &Path) -> usize {
+        let smaps = std::fs::read_to_string("/proc/self/smaps").unwrap();
+        let name = file.canonicalize().unwrap().display().to_string();
+        let mut inside = false;
+        let mut kib = 0;
+        for line in smaps.lines() {
+            if line.contains('-') && line.split_whitespace().nth(1).is_some_and(|perms| perms.len() == 4) {
+                inside = line.ends_with(&name);
+            } else if inside && line.starts_with("Rss:") {
+                kib += line.split_whitespace().nth(1).unwrap().parse::<usize>().unwrap();
+            }
+        }
+        kib
+    }
+
+    /// Weights read from a mapped file do not stay resident in the map: each tensor's pages are let go once it is
+    /// copied, so building a model holds one copy of its weights, not two.
+    #[test]
+    fn loaded_tensors_leave_no_resident_file_pages() {
+        let dir = std::env::temp_dir().join(format!("nodrift3r-weights-map-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("w.safetensors");
+        let tensors: Vec<(String, Tensor)> =
+            (0..4).map(|i| (format!("t{i}"), Tensor::full(i as f32, (256, 1024), &Device::Cpu).unwrap())).collect();
+        candle_core::safetensors::save(&tensors.iter().cloned().collect(), &file).unwrap();
+        let vb = VarBuilder::from_backend(Box::new(StrictSafetensors::open(&file).unwrap()), DType::F32, Device::Cpu);
+        let mut loaded = Vec::new();
+        for (name, t) in &tensors {
+            let back = vb.get((256, 1024), name).unwrap();
+            assert_eq!(back.to_vec2::<f32>().unwrap(), t.to_vec2::<f32>().unwrap(), "{name}");
+            loaded.push(back);
+        }
+        // 4 MiB read through the map: what stays resident is at most the header's page and its neighbour
+        let kib = resident_kib(&file);
+        assert!(kib <= 8, "{kib} KiB of the 4 MiB file stay resident after loading");
+        drop(vb);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -7,6 +7,8 @@
 //! COLMAP export's multi-view tracks are checked on a prediction with exact cameras and depth (the synthetic room),
 //! against the views that truly see each point, and through pycolmap's bundle adjustment.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
@@ -22,31 +24,11 @@ use nodrift3r::export::posed_scene::INIT_MAX_POINTS;
 use nodrift3r::prediction::Prediction;
 use serde_json::Value;
 
-const FETCH_SCRIPT: &str = "scripts/fetch_readback_tools.sh";
-
-fn repo(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
-}
+use common::cli::{repo, temp_dir};
+use common::tools_python;
 
 fn reconstruct(out: &Path, model: &str, extra: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_nodrift3r"))
-        .arg("reconstruct")
-        .arg(repo("fixtures/examples"))
-        .arg("--model")
-        .arg(repo(model))
-        .arg("-o")
-        .arg(out)
-        .args(["--process-res", "98", "--threads", "2"])
-        .args(extra)
-        .output()
-        .unwrap()
-}
-
-fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("nodrift3r-scene-exports-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::cli::reconstruct(&[&repo("fixtures/examples")], &repo(model), out, extra)
 }
 
 /// The successful run every test reads (made once).
@@ -161,20 +143,6 @@ fn own_nerfstudio_reader_sees_the_cameras() {
     let json: Value = serde_json::from_slice(&std::fs::read(out.join("transforms/transforms.json")).unwrap()).unwrap();
     assert_eq!(json["ply_file_path"], "sparse_pc.ply");
     assert_eq!(read_points_ply(&out.join("transforms/sparse_pc.ply")), read_points_ply(&out.join("points.ply")));
-}
-
-/// The read-back venv's python: `$NODRIFT3R_TOOLS_VENV`, else `$XDG_CACHE_HOME/nodrift3r/venv-tools` (absolute
-/// only), else `~/.cache/nodrift3r/venv-tools`, as the fetch script installs it.
-fn tools_python() -> PathBuf {
-    let venv = match (std::env::var_os("NODRIFT3R_TOOLS_VENV"), std::env::var_os("XDG_CACHE_HOME")) {
-        (Some(v), _) => PathBuf::from(v),
-        (None, Some(x)) if Path::new(&x).is_absolute() => PathBuf::from(x).join("nodrift3r/venv-tools"),
-        _ => PathBuf::from(std::env::var_os("HOME").expect("HOME is not set")).join(".cache/nodrift3r/venv-tools"),
-    };
-    let python = venv.join("bin/python");
-    let ok = Command::new(&python).args(["-c", "import pycolmap, plyfile, numpy"]).output().is_ok_and(|o| o.status.success());
-    assert!(ok, "{} cannot import pycolmap, plyfile and numpy: run {FETCH_SCRIPT} first", python.display());
-    python
 }
 
 fn third_party_report() -> Value {

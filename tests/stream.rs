@@ -239,8 +239,9 @@ fn count_chunks(work: &Path) -> usize {
 #[test]
 fn bad_chunk_options_are_refused_clearly() {
     let dir = temp_dir("stream-bad");
-    let cases: [(&[&str], &str); 3] = [
+    let cases: [(&[&str], &str); 4] = [
         (&["--chunk", "1"], "at least 2 frames"),
+        (&["--chunk", "2", "--overlap", "1", "--export", "cameras,glb"], "drop glb from --export"),
         (&["--chunk", "8", "--overlap", "8"], "must be smaller than --chunk 8"),
         (&["--chunk", "8", "--overlap", "0"], "--overlap 0"),
     ];
@@ -275,7 +276,7 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
     let mut c = bin();
     c.arg("reconstruct").arg(&images).arg("--model").arg(tiny_model()).arg("-o").arg(&out);
     c.args(["--process-res", "42", "--threads", "2", "--chunk", "12", "--overlap", "4", "--no-loop-closure"]);
-    c.args(["--export", "cameras,points,gs_ply,spz,splat,depth,transforms", "--max-points", "300"]);
+    c.args(["--export", "cameras,points,gs_ply,spz,splat,depth,transforms,colmap", "--max-points", "300"]);
     let o = c.output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let g = splat_wgpu::ply::read_ply(&out.join("gaussians.ply")).unwrap();
@@ -308,9 +309,104 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
         assert_eq!((f.width, f.height), (42, 28));
     }
     assert!(out.join("transforms/sparse_pc.ply").is_file());
+    // and so does colmap/ (its tracks are checked on exact truth below)
+    let back = load_dataset(&[out.join("colmap")]).unwrap().remove(0).frames;
+    assert_eq!(back.iter().map(|f| f.name.as_str()).collect::<Vec<_>>(), cams["cameras"].as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap()).collect::<Vec<_>>());
     let ply = std::fs::read(out.join("points.ply")).unwrap();
     let header = String::from_utf8_lossy(&ply[..200]).to_string();
     let count: usize = header.split("element vertex ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap();
     assert!((1..=300).contains(&count), "{count} points");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--export colmap` of a streamed run, on the exactly replayed truth (every chunk in its own similarity frame):
+/// one image and camera per frame (the stitched cameras), points from each chunk's owned frames whose tracks join
+/// the frames of that chunk, neighbours' frames included, and COLMAP's bundle adjustment (pycolmap,
+/// `scripts/colmap_tracks_ba.py`) uses them: the exported model stays put, perturbed cameras come back.
+#[test]
+fn a_streamed_colmap_model_joins_frames_across_chunk_owners_and_bundle_adjusts() {
+    use nodrift3r::data::formats::colmap;
+    use nodrift3r::export::ExportOptions;
+    use nodrift3r::stream::outputs::{write_outputs, StreamOutputs};
+    use nodrift3r::stream::store::ChunkStore;
+
+    let dir = temp_dir("stream-colmap");
+    let frames = scene(&dir, 30, CameraPath::Forward);
+    let exact = replay(frames.clone(), ReplayFaults::default());
+    let opts = StreamOptions { shape: ChunkShape { chunk: 12, overlap: 4 }, loops: None, ..Default::default() };
+    let work = dir.join("work");
+    let r = stream(&exact, &names(&frames), &work, inputs(&frames), serde_json::json!({"test": "colmap"}), &opts, None, &mut no_progress()).unwrap();
+    assert!(r.chunks.len() >= 3);
+    let out = dir.join("out");
+    let what = StreamOutputs {
+        cameras: true,
+        points: false,
+        gaussians: false,
+        spz: false,
+        splat: false,
+        depth: false,
+        transforms: false,
+        colmap: true,
+        max_points: 1000,
+        export: ExportOptions { seed: 0, colmap_text: true },
+    };
+    write_outputs(&r, &names(&frames), &ChunkStore { dir: work }, &out, &what).unwrap();
+
+    // the COLMAP model reads back through the dataset readers as cameras.json's cameras, with every frame's image
+    let cams = nodrift3r::export::cameras::read_cameras(&out.join("cameras.json")).unwrap().cameras;
+    let back = load_dataset(&[out.join("colmap")]).unwrap().remove(0).frames;
+    assert_eq!(back.len(), 30);
+    for (f, cam) in back.iter().zip(&cams) {
+        assert_eq!(f.name, cam.name);
+        assert!(f.image.is_file(), "{}", f.image.display());
+        assert!((0..4).all(|i| (0..4).all(|k| (f.w2c[(i, k)] - cam.w2c[i][k]).abs() < 1e-9)), "{}", f.name);
+    }
+    let model = out.join("colmap/sparse/0");
+    let pts = colmap::read_points3d(&out.join("colmap")).unwrap();
+    let text = temp_dir("stream-colmap-text");
+    for f in ["cameras.txt", "images.txt", "points3D.txt"] {
+        std::fs::copy(model.join(f), text.join(f)).unwrap();
+    }
+    assert_eq!(colmap::read_points3d(&text).unwrap(), pts, "text and binary points3D differ");
+
+    // every track stays inside one chunk (the chunk whose depth confirmed it), has two views or more, and many
+    // join frames that different chunks own (the overlaps tie the chunks together)
+    let frame_of = |image_id: u32| image_id as usize - 1;
+    let mut across = 0;
+    for p in &pts {
+        assert!(p.track.len() >= 2, "point {} has a single observation", p.id);
+        let lo = p.track.iter().map(|t| frame_of(t.0)).min().unwrap();
+        let hi = p.track.iter().map(|t| frame_of(t.0)).max().unwrap();
+        assert!(r.chunks.iter().any(|c| c.start <= lo && hi < c.end), "point {}: frames {lo}..={hi} span no chunk", p.id);
+        let owners: std::collections::HashSet<usize> = p.track.iter().map(|t| r.owners[frame_of(t.0)]).collect();
+        across += (owners.len() > 1) as usize;
+    }
+    let mean = pts.iter().map(|p| p.track.len()).sum::<usize>() as f64 / pts.len() as f64;
+    eprintln!("{} points, mean track {mean:.2}, {across} joining frames of different owners", pts.len());
+    assert!(pts.len() > 5000 && mean > 3.0, "{} points, mean track {mean}", pts.len());
+    assert!(across * 2 > pts.len(), "{across} of {} points join frames of different owners", pts.len());
+
+    let report = dir.join("ba.json");
+    let o = std::process::Command::new(common::tools_python())
+        .arg(common::cli::repo("scripts/colmap_tracks_ba.py"))
+        .arg(&model)
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "pycolmap BA failed: {}", String::from_utf8_lossy(&o.stderr));
+    let rep: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    eprintln!("{}", serde_json::to_string_pretty(&rep).unwrap());
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"));
+    assert!(f(&rep["tracks"]["max_reprojection_px"]) < 1e-3, "{}", rep["tracks"]);
+    let a = &rep["as_exported"];
+    let (before, after) = (f(&a["mean_reprojection_px_before"]), f(&a["mean_reprojection_px_after"]));
+    assert!(before < 1e-4 && after <= before + 1e-6, "{a}");
+    assert!(f(&a["pose_change"]["max_rotation_deg"]) < 1e-3, "{a}");
+    let p = &rep["perturbed"];
+    assert!(p["termination"] == "CONVERGENCE" && p["usable"] == true, "{p}");
+    let (before, after) = (f(&p["mean_reprojection_px_before"]), f(&p["mean_reprojection_px_after"]));
+    assert!(before > 1.0 && after < 1e-2, "{p}");
+    assert!(f(&p["pose_offset_after"]["max_rotation_deg"]) < 0.01, "{p}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&text);
 }

@@ -124,6 +124,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         infer_gs: options.infer_gs || (formats.contains(&ExportFormat::Npz) && engine.model.main_net().config().rgc.is_some()),
         ..options
     };
+    let export_opts = export::ExportOptions { seed: args.seed, colmap_text: args.colmap_text };
     if views.paths.len() > shape.chunk {
         anyhow::ensure!(
             conditioning.is_none() && !args.use_known_cameras,
@@ -133,7 +134,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         );
         let formats = if args.export.is_none() { vec![ExportFormat::Cameras, ExportFormat::Points] } else { formats };
         let options = ReconstructOptions { infer_gs: formats.iter().any(|f| f.needs_gaussians()), ..options };
-        let request = StreamRequest { shape, loop_closure: !args.no_loop_closure, descriptor, max_points: args.max_points };
+        let request = StreamRequest { shape, loop_closure: !args.no_loop_closure, descriptor, max_points: args.max_points, export: export_opts };
         let inputs = stream::describe_inputs(&args.inputs, &format!("{sampling:?}"));
         let (result, written) = stream::reconstruct_streamed(&engine, &views.paths, &views.names, &options, &request, &formats, inputs, &args.output)?;
         eprintln!("{}", stream::summary(&result));
@@ -145,7 +146,6 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     let known = conditioning.as_ref().or(views.cameras.as_ref());
     let run = engine.reconstruct_views(&views.paths, &views.names, known, &options)?;
     std::fs::create_dir_all(&args.output).with_context(|| format!("cannot create {}", args.output.display()))?;
-    let export_opts = export::ExportOptions { seed: args.seed, colmap_text: args.colmap_text };
     let written = run.export(&args.output, &formats, &export_opts)?;
     eprintln!("{}", run.summary());
     for w in written {

@@ -6,12 +6,13 @@
 //! - [`align`]: the robust similarity between two chunks' points of their shared frames
 //! - [`retrieval`], [`descriptors`]: loop candidates from DINOv2 descriptors
 //! - [`pose_graph`]: the Sim(3) pose graph over chunks that loop links close
-//! - [`stitch`]: the run itself; [`merge`], [`outputs`]: the sequence-wide files
+//! - [`stitch`]: the run itself; [`merge`], [`outputs`], [`colmap`]: the sequence-wide files
 //! - [`bench`]: `bench --stream`, stitching measured against exact truth
 //! - [`predictor`]: a streamed reconstruction behind `eval`'s prediction interface (`eval --chunk`)
 
 pub mod align;
 pub mod bench;
+pub mod colmap;
 pub mod descriptors;
 pub mod merge;
 pub mod outputs;
@@ -68,7 +69,7 @@ use self::retrieval::Descriptor;
 use self::source::{ChunkSource, NetworkChunks};
 use self::stitch::{stream, LoopOptions, StreamOptions, StreamResult};
 use self::store::ChunkStore;
-use crate::export::ExportFormat;
+use crate::export::{ExportFormat, ExportOptions};
 use crate::model::dinov2::{resolve_dinov2, Dinov2};
 use crate::pipeline::{Engine, ReconstructOptions};
 
@@ -79,19 +80,21 @@ pub struct StreamRequest {
     pub loop_closure: bool,
     pub descriptor: Descriptor,
     pub max_points: usize,
+    /// the COLMAP export's seed and text switch
+    pub export: ExportOptions,
 }
 
 /// The exports a streamed run writes; the others are refused with the list.
-pub fn stream_outputs(formats: &[ExportFormat], max_points: usize) -> Result<StreamOutputs> {
+pub fn stream_outputs(formats: &[ExportFormat], max_points: usize, export: ExportOptions) -> Result<StreamOutputs> {
     let unsupported: Vec<&str> = formats
         .iter()
-        .filter(|f| !matches!(f, ExportFormat::Cameras | ExportFormat::Points | ExportFormat::Gaussians | ExportFormat::Spz | ExportFormat::Splat | ExportFormat::Depth | ExportFormat::Transforms))
+        .filter(|f| !matches!(f, ExportFormat::Cameras | ExportFormat::Points | ExportFormat::Gaussians | ExportFormat::Spz | ExportFormat::Splat | ExportFormat::Depth | ExportFormat::Transforms | ExportFormat::Colmap))
         .map(|f| f.name())
         .collect();
     if !unsupported.is_empty() {
         bail!(
-            "a streamed run writes cameras, points, gs_ply, spz, splat, depth and transforms for the whole sequence; drop {} from --export \
-             (single-pass runs, up to --chunk frames, write every format)",
+            "a streamed run writes cameras, points, gs_ply, spz, splat, depth, colmap and transforms for the whole sequence; drop {} from \
+             --export (single-pass runs, up to --chunk frames, write every format)",
             unsupported.join(", ")
         );
     }
@@ -103,7 +106,9 @@ pub fn stream_outputs(formats: &[ExportFormat], max_points: usize) -> Result<Str
         splat: formats.contains(&ExportFormat::Splat),
         depth: formats.contains(&ExportFormat::Depth),
         transforms: formats.contains(&ExportFormat::Transforms),
+        colmap: formats.contains(&ExportFormat::Colmap),
         max_points,
+        export,
     })
 }
 
@@ -175,7 +180,7 @@ pub fn reconstruct_streamed(
     inputs: serde_json::Value,
     out: &Path,
 ) -> Result<(StreamResult, Vec<PathBuf>)> {
-    let outputs = stream_outputs(formats, request.max_points)?;
+    let outputs = stream_outputs(formats, request.max_points, request.export)?;
     let source = NetworkChunks { engine, paths: paths.to_vec(), names: names.to_vec(), options: options.clone() };
     let mode = if engine.model.is_metric() { AlignMode::Se3 } else { AlignMode::Sim3 };
     let descriptors = match request.loop_closure {

@@ -1,7 +1,7 @@
 //! What a streamed run writes for the whole sequence: `cameras.json` (every frame, in the world frame of the first
 //! chunk, loop-closed when loops were accepted), `points.ply` (voxel-downsampled, at most `max_points`),
 //! `gaussians.ply` for models with Gaussians (each frame's from the chunk that owns it), `transforms/` (nerfstudio),
-//! and `stream.json` (chunks,
+//! `colmap/` (images + `sparse/0` with multi-view tracks, [`super::colmap`]), and `stream.json` (chunks,
 //! links with their residuals, loops found and accepted). The points and Gaussians come from a second pass over the
 //! chunk files, one chunk in memory at a time.
 
@@ -11,6 +11,7 @@ use anyhow::{Context, Result};
 use serde_json::json;
 
 use super::align::Sim3;
+use super::colmap::StreamedSparseModel;
 use super::merge::{GaussianPlyWriter, Splat, SplatTransform, VoxelCloud};
 use super::stitch::StreamResult;
 use super::stitch::chunk_name;
@@ -38,7 +39,10 @@ pub struct StreamOutputs {
     /// `transforms/`: every frame's processed image, nerfstudio `transforms.json` and the merged cloud as
     /// `sparse_pc.ply`
     pub transforms: bool,
+    /// `colmap/`: every frame's processed image and `sparse/0` (binary, plus text with `export.colmap_text`)
+    pub colmap: bool,
     pub max_points: usize,
+    pub export: crate::export::ExportOptions,
 }
 
 /// The cameras of every frame in the final world frame.
@@ -68,6 +72,17 @@ pub fn camera_file(result: &StreamResult, names: &[String]) -> CameraFile {
 fn owned(result: &StreamResult, c: usize) -> Vec<usize> {
     let r = &result.chunks[c];
     r.clone().filter(|&f| result.owners[f] == c).map(|f| f - r.start).collect()
+}
+
+/// `dir/images/<frame>.png` for chunk `pred`'s owned `frames` (`cameras`: the chunk's frames' records).
+fn write_images(dir: &Path, pred: &Prediction, frames: &[usize], cameras: &[CameraRecord]) -> Result<()> {
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).with_context(|| format!("cannot create {}", images.display()))?;
+    for &j in frames {
+        let path = images.join(image_name(&cameras[j]));
+        write_atomically(&path, |tmp| Ok(pred.images[j].save_with_format(tmp, image::ImageFormat::Png)?))?;
+    }
+    Ok(())
 }
 
 /// Adds chunk `pred`'s owned frames' confident points, moved by `t`, to the cloud.
@@ -141,22 +156,23 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
         write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
         written.push(p);
     }
-    let transforms_dir = out.join("transforms");
+    let (transforms_dir, colmap_dir) = (out.join("transforms"), out.join("colmap"));
     let cameras = camera_file(result, names).cameras;
-    if what.points || what.gaussians || what.spz || what.splat || what.depth || what.transforms {
+    if what.points || what.gaussians || what.spz || what.splat || what.depth || what.transforms || what.colmap {
         let transforms = result.transforms();
         let mut cloud = None;
+        let mut sparse = what.colmap.then(|| StreamedSparseModel::new(names.len(), what.export.seed));
         let mut writer = if what.gaussians || what.spz || what.splat { Some(GaussianPlyWriter::create(&out.join("gaussians.ply"))?) } else { None };
         for (c, r) in result.chunks.iter().enumerate() {
             let pred = store.load(&chunk_name(c), r.clone().map(|f| names[f].clone()).collect())?;
             let frames = owned(result, c);
-            if what.transforms {
-                for &j in &frames {
-                    let cam = &cameras[r.start + j];
-                    let path = transforms_dir.join("images").join(image_name(cam));
-                    std::fs::create_dir_all(path.parent().unwrap()).with_context(|| format!("cannot create {}", transforms_dir.display()))?;
-                    write_atomically(&path, |tmp| Ok(pred.images[j].save_with_format(tmp, image::ImageFormat::Png)?))?;
+            for (on, dir) in [(what.transforms, &transforms_dir), (what.colmap, &colmap_dir)] {
+                if on {
+                    write_images(dir, &pred, &frames, &cameras[r.start..r.end])?;
                 }
+            }
+            if let Some(model) = sparse.as_mut() {
+                model.add_chunk(c, &pred, r.clone(), &frames, &cameras, transforms[c].scale)?;
             }
             if what.depth {
                 let (h, w) = (pred.height, pred.width);
@@ -189,6 +205,16 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
             let p = transforms_dir.join("transforms.json");
             write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &json)?))?;
             written.push(p);
+        }
+        if let Some(model) = sparse {
+            let files = model.files(&cameras, what.export.colmap_text)?;
+            let sparse_dir = colmap_dir.join("sparse").join("0");
+            std::fs::create_dir_all(&sparse_dir).with_context(|| format!("cannot create {}", sparse_dir.display()))?;
+            for (name, bytes) in files {
+                let p = sparse_dir.join(name);
+                write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
+                written.push(p);
+            }
         }
         if let Some(w) = writer {
             let ply = w.finish()?;

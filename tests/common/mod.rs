@@ -8,7 +8,8 @@ pub mod train;
 use anyhow::{ensure, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::sync::OnceLock;
 
 pub fn fixture_dir(rel: &str) -> PathBuf {
@@ -96,4 +97,18 @@ pub fn assert_slices_close(what: &str, ours: &[f64], reference: &[f64], tol: f64
     let scale = reference.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-6);
     let e = ours.iter().zip(reference).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / scale;
     assert!(e <= tol, "{what}: relative error {e:.3e} > {tol:.0e}");
+}
+
+/// The read-back venv's python: `$NODRIFT3R_TOOLS_VENV`, else `$XDG_CACHE_HOME/nodrift3r/venv-tools` (absolute
+/// only), else `~/.cache/nodrift3r/venv-tools`, as the fetch script installs it.
+pub fn tools_python() -> PathBuf {
+    let venv = match (std::env::var_os("NODRIFT3R_TOOLS_VENV"), std::env::var_os("XDG_CACHE_HOME")) {
+        (Some(v), _) => PathBuf::from(v),
+        (None, Some(x)) if Path::new(&x).is_absolute() => PathBuf::from(x).join("nodrift3r/venv-tools"),
+        _ => PathBuf::from(std::env::var_os("HOME").expect("HOME is not set")).join(".cache/nodrift3r/venv-tools"),
+    };
+    let python = venv.join("bin/python");
+    let ok = Command::new(&python).args(["-c", "import pycolmap, plyfile, numpy"]).output().is_ok_and(|o| o.status.success());
+    assert!(ok, "{} cannot import pycolmap, plyfile and numpy: run scripts/fetch_readback_tools.sh first", python.display());
+    python
 }

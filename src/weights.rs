@@ -6,7 +6,7 @@
 //! LayerNorm (DA3_SPEC g): `output_conv2_aux.{1,2,3}.2.*` are read from `output_conv2_aux.0.2.*`.
 
 use anyhow::{bail, Context, Result};
-use candle_core::safetensors::{BufferedSafetensors, MmapedSafetensors};
+use candle_core::safetensors::BufferedSafetensors;
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::{var_builder::SimpleBackend, Init, VarBuilder};
 use std::collections::{BTreeMap, BTreeSet};
@@ -109,57 +109,86 @@ pub fn stored_name(name: &str) -> std::borrow::Cow<'_, str> {
     name.into()
 }
 
-/// Where a strict backend's tensors live: a mapped file or bytes in memory.
+/// A safetensors file read tensor by tensor with positioned reads, never mapped. Each tensor is read straight into
+/// the buffer it is built from, so building a model holds one copy of its weights: candle's CPU storage owns its
+/// buffer and cannot alias a map, and a mapped file's pages, once read, stay resident beside the copies (a 5.4 GB
+/// DA3-GIANT peaked at twice its size that way; dropping each tensor's pages after its copy, with madvise, kept one
+/// copy but made the load 3-7x slower here).
+struct FileTensors {
+    file: std::sync::Mutex<std::fs::File>,
+    data_start: u64,
+    tensors: BTreeMap<String, safetensors::tensor::TensorInfo>,
+}
+
+impl FileTensors {
+    fn open(path: &Path) -> Result<Self> {
+        use std::io::Read;
+        let mut file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+        let len = file.metadata().with_context(|| format!("cannot read {}", path.display()))?.len();
+        let mut n = [0u8; 8];
+        file.read_exact(&mut n).with_context(|| format!("{} is too short for a safetensors header", path.display()))?;
+        let n = u64::from_le_bytes(n);
+        anyhow::ensure!(n <= 100 << 20 && 8 + n <= len, "{}: the safetensors header length {n} does not fit the file ({len} bytes)", path.display());
+        let mut header = vec![0u8; n as usize];
+        file.read_exact(&mut header).with_context(|| format!("cannot read the header of {}", path.display()))?;
+        let meta: safetensors::tensor::Metadata =
+            serde_json::from_slice(&header).with_context(|| format!("{}: the safetensors header is not valid", path.display()))?;
+        let data_len = len - 8 - n;
+        let tensors: BTreeMap<String, safetensors::tensor::TensorInfo> = meta.tensors().into_iter().map(|(k, v)| (k, v.clone())).collect();
+        for (name, info) in &tensors {
+            let (start, end) = info.data_offsets;
+            let bytes = info.shape.iter().product::<usize>() * info.dtype.bitsize() / 8;
+            anyhow::ensure!(
+                start <= end && end as u64 <= data_len && end - start == bytes,
+                "{}: tensor `{name}` ({:?} {:?}) claims bytes {start}..{end} of {data_len}: the file is truncated or damaged",
+                path.display(),
+                info.dtype,
+                info.shape
+            );
+        }
+        Ok(Self { file: std::sync::Mutex::new(file), data_start: 8 + n, tensors })
+    }
+
+    fn load(&self, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
+        use candle_core::safetensors::Load;
+        use std::io::{Read, Seek, SeekFrom};
+        let info = self.tensors.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no tensor `{name}`")))?;
+        let (start, end) = info.data_offsets;
+        let mut bytes = vec![0u8; end - start];
+        {
+            let mut file = self.file.lock().unwrap();
+            file.seek(SeekFrom::Start(self.data_start + start as u64))?;
+            file.read_exact(&mut bytes)?;
+        }
+        safetensors::tensor::TensorView::new(info.dtype, info.shape.clone(), &bytes).map_err(candle_core::Error::wrap)?.load(dev)
+    }
+}
+
+/// Where a strict backend's tensors live: a file on disk or bytes in memory.
 enum Storage {
-    Mapped(MmapedSafetensors),
+    File(FileTensors),
     Buffer(BufferedSafetensors),
 }
 
 impl Storage {
-    fn get(&self, name: &str) -> candle_core::Result<safetensors::tensor::TensorView<'_>> {
+    fn shape(&self, name: &str) -> Option<Vec<usize>> {
         match self {
-            Self::Mapped(st) => st.get(name),
-            Self::Buffer(st) => st.get(name),
+            Self::File(f) => f.tensors.get(name).map(|t| t.shape.clone()),
+            Self::Buffer(st) => st.get(name).ok().map(|v| v.shape().to_vec()),
         }
     }
-    /// The tensor `name` on `dev`. From a mapped file, the tensor is a copy (candle's CPU storage owns its buffer,
-    /// so it cannot alias the map), and the file's pages it was read from are let go at once: left resident, they
-    /// would count as a second copy of every weight until the model is built (a 5.4 GB DA3-GIANT peaked at twice
-    /// its size). The pages are clean and the map read-only, so a later read just faults them in again.
     fn load(&self, name: &str, dev: &Device) -> candle_core::Result<Tensor> {
         match self {
-            Self::Mapped(st) => {
-                let t = st.load(name, dev)?;
-                release_pages(st.get(name)?.data());
-                Ok(t)
-            }
+            Self::File(f) => f.load(name, dev),
             Self::Buffer(st) => st.load(name, dev),
         }
     }
-    fn tensors(&self) -> Vec<(String, safetensors::tensor::TensorView<'_>)> {
+    fn inventory(&self) -> BTreeMap<String, Vec<usize>> {
         match self {
-            Self::Mapped(st) => st.tensors(),
-            Self::Buffer(st) => st.tensors(),
+            Self::File(f) => f.tensors.iter().map(|(n, t)| (n.clone(), t.shape.clone())).collect(),
+            Self::Buffer(st) => st.tensors().into_iter().map(|(n, v)| (n, v.shape().to_vec())).collect(),
         }
     }
-}
-
-/// Drops the resident pages under `bytes`, a slice of a read-only file map (rounded out to whole pages: a
-/// neighbouring tensor sharing an edge page reads it back from the file).
-fn release_pages(bytes: &[u8]) {
-    #[cfg(unix)]
-    {
-        // SAFETY: sysconf has no preconditions; madvise only changes residency of pages inside a live read-only
-        // file map (the slice borrows it), whose contents stay the file's.
-        let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(1) as usize;
-        let start = bytes.as_ptr() as usize / page * page;
-        let end = (bytes.as_ptr() as usize + bytes.len()).div_ceil(page) * page;
-        if end > start {
-            unsafe { libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_DONTNEED) };
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = bytes;
 }
 
 /// Strict safetensors backend that records what the network consumed.
@@ -171,10 +200,8 @@ pub struct StrictSafetensors {
 
 impl StrictSafetensors {
     pub fn open(file: &Path) -> Result<Self> {
-        // SAFETY: the file is mapped read-only; modifying it while loaded is the user's error, as in candle.
-        let st = unsafe { MmapedSafetensors::new(file) }
-            .with_context(|| format!("{} is not a readable safetensors file", file.display()))?;
-        Ok(Self { file: file.to_path_buf(), st: Storage::Mapped(st), used: Default::default() })
+        let st = FileTensors::open(file).with_context(|| format!("{} is not a readable safetensors file", file.display()))?;
+        Ok(Self { file: file.to_path_buf(), st: Storage::File(st), used: Default::default() })
     }
 
     /// [`StrictSafetensors::open`] on a file's bytes; `name` labels errors.
@@ -185,7 +212,7 @@ impl StrictSafetensors {
 
     /// Names and shapes of every tensor in the file.
     pub fn inventory(&self) -> BTreeMap<String, Vec<usize>> {
-        self.st.tensors().into_iter().map(|(n, v)| (n, v.shape().to_vec())).collect()
+        self.st.inventory()
     }
 
     pub fn used_handle(&self) -> Arc<Mutex<BTreeSet<String>>> {
@@ -196,18 +223,17 @@ impl StrictSafetensors {
 impl SimpleBackend for StrictSafetensors {
     fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         let stored = stored_name(name);
-        let view = self.st.get(&stored).map_err(|_| {
+        let shape = self.st.shape(&stored).ok_or_else(|| {
             candle_core::Error::Msg(format!(
                 "{}: missing tensor `{stored}` (expected shape {:?})",
                 self.file.display(),
                 s.dims()
             ))
         })?;
-        if view.shape() != s.dims() {
+        if shape != s.dims() {
             return Err(candle_core::Error::Msg(format!(
-                "{}: tensor `{stored}` has shape {:?}, the model expects {:?}",
+                "{}: tensor `{stored}` has shape {shape:?}, the model expects {:?}",
                 self.file.display(),
-                view.shape(),
                 s.dims()
             )));
         }
@@ -222,7 +248,7 @@ impl SimpleBackend for StrictSafetensors {
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.st.get(&stored_name(name)).is_ok()
+        self.st.shape(&stored_name(name)).is_some()
     }
 }
 
@@ -467,7 +493,7 @@ mod trainable_tests {
 }
 
 #[cfg(all(test, target_os = "linux"))]
-mod mapped_tests {
+mod file_tests {
     use super::*;
 
     /// Resident kilobytes of `file`'s maps in this process (`/proc/self/smaps`).
@@ -486,8 +512,8 @@ mod mapped_tests {
         kib
     }
 
-    /// Weights read from a mapped file do not stay resident in the map: each tensor's pages are let go once it is
-    /// copied, so building a model holds one copy of its weights, not two.
+    /// Weights read from a file leave none of its pages resident in this process (no map holding a second copy of
+    /// every weight while the model is built).
     #[test]
     fn loaded_tensors_leave_no_resident_file_pages() {
         let dir = std::env::temp_dir().join(format!("nodrift3r-weights-map-{}", std::process::id()));
@@ -507,6 +533,28 @@ mod mapped_tests {
         let kib = resident_kib(&file);
         assert!(kib <= 8, "{kib} KiB of the 4 MiB file stay resident after loading");
         drop(vb);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Stored dtypes convert on load; a cut-off file is refused at open, naming the file.
+    #[test]
+    fn other_dtypes_load_and_a_truncated_file_is_refused() {
+        let dir = std::env::temp_dir().join(format!("nodrift3r-weights-file-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("w.safetensors");
+        let values: Vec<f32> = (0..64).map(|i| i as f32 * 0.25).collect();
+        let t = Tensor::from_vec(values.clone(), (8, 8), &Device::Cpu).unwrap().to_dtype(DType::F16).unwrap();
+        candle_core::safetensors::save(&[("w".to_string(), t)].into_iter().collect(), &file).unwrap();
+        let vb = VarBuilder::from_backend(Box::new(StrictSafetensors::open(&file).unwrap()), DType::F32, Device::Cpu);
+        assert_eq!(vb.get((8, 8), "w").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(), values);
+        let e = vb.get((4, 16), "w").unwrap_err().to_string();
+        assert!(e.contains("has shape [8, 8]") && e.contains("w.safetensors"), "{e}");
+        let bytes = std::fs::read(&file).unwrap();
+        std::fs::write(&file, &bytes[..bytes.len() - 10]).unwrap();
+        let e = format!("{:#}", StrictSafetensors::open(&file).err().unwrap());
+        assert!(e.contains("w.safetensors") && e.contains("truncated"), "{e}");
+        std::fs::write(&file, &bytes[..6]).unwrap();
+        assert!(format!("{:#}", StrictSafetensors::open(&file).err().unwrap()).contains("too short"));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -284,6 +284,13 @@ pub fn run_ops(preset_name: &str, views: usize, resolution: usize, repeats: usiz
     let (qkv, proj) = (linear(vb.pp("qkv"), d, 3 * d)?, linear(vb.pp("proj"), d, d)?);
     let (fc1, fc2) = (linear(vb.pp("fc1"), d, hidden)?, linear(vb.pp("fc2"), hidden, d)?);
     let norm = LayerNorm::new(vb.pp("norm"), d, 1e-6)?;
+    // candle's own int8 product (ggml's q8_0: blocks of 32 weights with one f32 scale, the activations quantised
+    // to q8_0 on the fly), the library option for `--dtype int8`, on the same weights
+    let q8 = |name: &str, rows: usize, cols: usize| -> Result<candle_core::quantized::QMatMul> {
+        let w = vb.get((rows, cols), &format!("{name}.weight"))?;
+        Ok(candle_core::quantized::QMatMul::from_qtensor(candle_core::quantized::QTensor::quantize(&w, candle_core::quantized::GgmlDType::Q8_0)?)?)
+    };
+    let (qkv_q8, fc1_q8) = (q8("qkv", 3 * d, d)?, q8("fc1", hidden, d)?);
     let tokens = 1 + (resolution / 14).pow(2);
     let x = Tensor::randn(0f32, 1.0, (views, tokens, d), &dev)?;
     let joint = x.reshape((1, views * tokens, d))?;
@@ -302,6 +309,8 @@ pub fn run_ops(preset_name: &str, views: usize, resolution: usize, repeats: usiz
         ("proj", time(&|| proj.forward(&x))?),
         ("fc1", time(&|| fc1.forward(&x))?),
         ("fc2", time(&|| fc2.forward(&h))?),
+        ("qkv q8_0 (candle)", time(&|| qkv_q8.forward(&x))?),
+        ("fc1 q8_0 (candle)", time(&|| fc1_q8.forward(&x))?),
         ("gelu", time(&|| gelu_erf(&h))?),
         ("layernorm", time(&|| norm.forward(&x))?),
         ("attention per view", time(&|| scaled_dot_product_attention(&q, &q, &q))?),

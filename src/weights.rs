@@ -154,12 +154,20 @@ impl FileTensors {
         use std::io::{Read, Seek, SeekFrom};
         let info = self.tensors.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no tensor `{name}`")))?;
         let (start, end) = info.data_offsets;
-        let mut bytes = vec![0u8; end - start];
-        {
+        let read = |buf: &mut [u8]| -> std::io::Result<()> {
             let mut file = self.file.lock().unwrap();
             file.seek(SeekFrom::Start(self.data_start + start as u64))?;
-            file.read_exact(&mut bytes)?;
+            file.read_exact(buf)
+        };
+        if cfg!(target_endian = "little") && info.dtype == safetensors::Dtype::F32 && dev.is_cpu() {
+            // straight into the tensor's own buffer: no staging copy
+            let mut values = vec![0f32; (end - start) / 4];
+            // SAFETY: any bytes are a valid f32; the byte view covers exactly the vector's initialised elements
+            read(unsafe { std::slice::from_raw_parts_mut(values.as_mut_ptr() as *mut u8, end - start) })?;
+            return Tensor::from_vec(values, info.shape.clone(), dev);
         }
+        let mut bytes = vec![0u8; end - start];
+        read(&mut bytes)?;
         safetensors::tensor::TensorView::new(info.dtype, info.shape.clone(), &bytes).map_err(candle_core::Error::wrap)?.load(dev)
     }
 }

@@ -64,8 +64,8 @@ pub fn run(preset_name: &str, views: &[usize], resolution: usize, repeats: usize
             device.synchronize()?;
             Ok(out.timings)
         })?;
-        if crate::model::blas::precision() == crate::model::blas::Precision::Bf16 {
-            eprintln!("{}", bf16_accuracy(&model, &images)?);
+        if crate::model::blas::precision() != crate::model::blas::Precision::F32 {
+            eprintln!("{}", low_precision_accuracy(&model, &images)?);
         }
         let row = BenchRow { views: s, resolution: side, stages, total, peak_rss_bytes: peak_rss_bytes() };
         eprintln!("{}", format_row(preset_name, &row));
@@ -74,14 +74,15 @@ pub fn run(preset_name: &str, views: &[usize], resolution: usize, repeats: usize
     Ok(rows)
 }
 
-/// Runs `images` once more with f32 products and compares with the bf16 run.
-fn bf16_accuracy(model: &Da3Model, images: &Tensor) -> Result<String> {
-    use crate::model::blas::{set_precision, Precision};
+/// Runs `images` once more with f32 products and compares with the run at the precision set (bf16 or int8).
+fn low_precision_accuracy(model: &Da3Model, images: &Tensor) -> Result<String> {
+    use crate::model::blas::{precision, set_precision, Precision};
+    let p = precision();
     let low = model.forward(images, None, &NetOptions::default(), None)?;
     set_precision(Precision::F32)?;
     let full = model.forward(images, None, &NetOptions::default(), None);
-    set_precision(Precision::Bf16)?;
-    Ok(format!("bf16 vs f32: {}", PrecisionGap::between(&low, &full?)?))
+    set_precision(p)?;
+    Ok(format!("{p:?} vs f32: {}", PrecisionGap::between(&low, &full?)?))
 }
 
 /// How far a run with lower-precision products (`low`) is from the f32 run (`full`): depth relative error (median and

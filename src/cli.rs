@@ -15,8 +15,8 @@ pub struct ComputeArgs {
     /// CPU threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Precision of the network's matrix products: f32, or bf16 (bf16 operands, f32 accumulation; needs an MKL
-    /// build and a CPU with AMX-BF16 or AVX512-BF16).
+    /// Precision of the network's matrix products: f32; bf16 (bf16 operands, f32 accumulation; needs an MKL build
+    /// and a CPU with AMX-BF16 or AVX512-BF16); or int8 (the linears as q8_0 integer products, CPU only).
     #[arg(long, default_value = "f32")]
     pub dtype: String,
     /// cpu, or cuda[:N] when built with `--features cuda`.
@@ -53,8 +53,16 @@ pub fn set_precision(dtype: &str, device: ComputeDevice) -> Result<()> {
         "--dtype bf16 is the CPU's bf16 path (an MKL build on a CPU with AMX-BF16 or AVX512-BF16); on {device:?} the \
          network runs in f32: leave --dtype at f32"
     );
+    anyhow::ensure!(
+        p != Precision::Int8 || device == ComputeDevice::Cpu,
+        "--dtype int8 is the CPU's int8 path; on {device:?} the network runs in f32: leave --dtype at f32"
+    );
     if p == Precision::Bf16 {
         eprintln!("matrix products in bf16 (f32 accumulation); everything else in f32");
+    }
+    if p == Precision::Int8 {
+        let simd = if cfg!(target_arch = "x86_64") && std::is_x86_feature_detected!("avx2") { "AVX2" } else { "scalar (no AVX2: slower than f32)" };
+        eprintln!("linears as int8 products (q8_0: blocks of 32 with one scale, activations quantised on the fly; {simd} dot products); everything else in f32");
     }
     blas::set_precision(p)
 }

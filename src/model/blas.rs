@@ -6,7 +6,7 @@
 //! operands, f32 accumulation and f32 results (AMX tiles where the CPU has them), with everything else
 //! (norms, softmax, activations, the heads' epilogues) in f32 — torch's CPU autocast rule.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use candle_core::WithDType;
 
@@ -14,8 +14,12 @@ use candle_core::WithDType;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Precision {
     #[default]
-    F32,
-    Bf16,
+    F32 = 0,
+    Bf16 = 1,
+    /// the linears as int8 products: candle's q8_0 (weights quantised once in blocks of 32 along the input, one
+    /// scale per block; activations quantised the same way on the fly; integer dot products, AVX2 where the CPU
+    /// has it); everything else f32
+    Int8 = 2,
 }
 
 impl std::str::FromStr for Precision {
@@ -24,12 +28,13 @@ impl std::str::FromStr for Precision {
         match s {
             "f32" | "fp32" => Ok(Self::F32),
             "bf16" => Ok(Self::Bf16),
-            other => anyhow::bail!("unknown dtype `{other}` (f32 | bf16)"),
+            "int8" => Ok(Self::Int8),
+            other => anyhow::bail!("unknown dtype `{other}` (f32 | bf16 | int8)"),
         }
     }
 }
 
-static BF16: AtomicBool = AtomicBool::new(false);
+static PRECISION: AtomicU8 = AtomicU8::new(0);
 
 /// Selects the precision of the matrix products for the whole process. bf16 needs an MKL build and a CPU
 /// with native bf16 products (AMX-BF16 or AVX512-BF16); without them this is an error that says which.
@@ -49,15 +54,15 @@ pub fn set_precision(p: Precision) -> anyhow::Result<()> {
              than f32; run with the default --dtype f32 (NODRIFT3R_BF16_EMULATED=1 forces it, for accuracy checks)"
         );
     }
-    BF16.store(p == Precision::Bf16, Ordering::Relaxed);
+    PRECISION.store(p as u8, Ordering::Relaxed);
     Ok(())
 }
 
 pub fn precision() -> Precision {
-    if BF16.load(Ordering::Relaxed) {
-        Precision::Bf16
-    } else {
-        Precision::F32
+    match PRECISION.load(Ordering::Relaxed) {
+        1 => Precision::Bf16,
+        2 => Precision::Int8,
+        _ => Precision::F32,
     }
 }
 

@@ -8,7 +8,7 @@ use candle_nn::VarBuilder;
 use nalgebra::{Matrix3, Matrix3x4};
 
 use super::block::{Block, BlockOptions};
-use super::ops::{gelu_erf, linear, LayerNorm, Linear};
+use super::ops::{gelu_erf, linear, linear_f32, LayerNorm, Linear};
 use crate::config::FfnKind;
 use crate::geometry::pose_encoding::{extri_intri_to_pose_encoding, pose_encoding_to_extri_intri};
 
@@ -33,7 +33,7 @@ pub struct CameraDec {
 impl CameraDec {
     /// `vb` at `model.cam_dec`; `dim_in` = 2·D for cat-token models.
     pub fn new(vb: VarBuilder, dim_in: usize) -> anyhow::Result<Self> {
-        let lin = |name: &str, out: usize| linear(vb.pp(name), dim_in, out);
+        let lin = |name: &str, out: usize| linear_f32(vb.pp(name), dim_in, out);
         Ok(Self {
             backbone: [lin("backbone.0", dim_in)?, lin("backbone.2", dim_in)?],
             fc_t: lin("fc_t", 3)?,

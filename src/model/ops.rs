@@ -84,6 +84,10 @@ pub struct Linear {
     bias: Tensor,
     /// the weight in bf16, made on first use under `--dtype bf16`
     weight_bf16: Arc<OnceLock<Vec<half::bf16>>>,
+    /// the weight in q8_0, made on first use under `--dtype int8`
+    weight_q8: Arc<OnceLock<std::result::Result<candle_core::quantized::QMatMul, String>>>,
+    /// whether `--dtype int8` may quantise it ([`linear_f32`] keeps it f32)
+    int8: bool,
 }
 
 impl Module for Linear {
@@ -92,7 +96,15 @@ impl Module for Linear {
         let (lead, inner) = dims.split_at(dims.len() - 1);
         let rows: usize = lead.iter().product();
         let x2 = x.reshape((rows, inner[0]))?;
-        let y = if bf16_product(&[&x2, &self.weight]) {
+        let y = if self.int8 && int8_product(&[&x2, &self.weight]) && inner[0] % Q8_BLOCK == 0 {
+            use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
+            let q = self.weight_q8.get_or_init(|| {
+                QTensor::quantize(&self.weight, GgmlDType::Q8_0).and_then(QMatMul::from_qtensor).map_err(|e| e.to_string())
+            });
+            let q = q.as_ref().map_err(|e| candle_core::Error::Msg(format!("linear: cannot quantise the weight to q8_0: {e}")))?;
+            enter_cpu_kernel("int8-linear")?;
+            q.forward(&x2.contiguous()?)?.broadcast_add(&self.bias)?
+        } else if bf16_product(&[&x2, &self.weight]) {
             let weight = self.weight_bf16.get_or_init(|| blas::to_bf16(&host_vec::<f32>(&self.weight).unwrap_or_default()));
             let (n, k) = self.weight.dims2()?;
             if weight.len() != n * k {
@@ -111,7 +123,24 @@ impl Module for Linear {
 }
 
 pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
-    Ok(Linear { weight: vb.get((out_dim, in_dim), "weight")?, bias: vb.get(out_dim, "bias")?, weight_bf16: Default::default() })
+    let (weight, bias) = (vb.get((out_dim, in_dim), "weight")?, vb.get(out_dim, "bias")?);
+    Ok(Linear { weight, bias, weight_bf16: Default::default(), weight_q8: Default::default(), int8: true })
+}
+
+/// A [`linear`] that `--dtype int8` leaves in f32: the camera decoder's, whose products have one row per view (int8
+/// would save nothing) and whose short raw quaternion turns quantisation error into degrees of rotation (4.4° on
+/// the tiny parity model with these quantised).
+pub fn linear_f32(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
+    Ok(Linear { int8: false, ..linear(vb, in_dim, out_dim)? })
+}
+
+/// q8_0's block: a linear whose input width is not a multiple of it stays f32 under `--dtype int8`.
+const Q8_BLOCK: usize = 32;
+
+/// Whether a linear of these f32 CPU tensors runs as an int8 product: only under `--dtype int8` and never for
+/// tracked tensors.
+fn int8_product(ts: &[&Tensor]) -> bool {
+    blas::precision() == Precision::Int8 && untracked_cpu_f32(ts)
 }
 
 /// Whether a product of these f32 CPU tensors runs in bf16: only under `--dtype bf16` and never for tracked

@@ -241,7 +241,7 @@ fn bad_chunk_options_are_refused_clearly() {
     let dir = temp_dir("stream-bad");
     let cases: [(&[&str], &str); 4] = [
         (&["--chunk", "1"], "at least 2 frames"),
-        (&["--chunk", "2", "--overlap", "1", "--export", "cameras,glb"], "drop glb from --export"),
+        (&["--chunk", "2", "--overlap", "1", "--export", "cameras,npz"], "drop npz from --export"),
         (&["--chunk", "8", "--overlap", "8"], "must be smaller than --chunk 8"),
         (&["--chunk", "8", "--overlap", "0"], "--overlap 0"),
     ];
@@ -276,7 +276,7 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
     let mut c = bin();
     c.arg("reconstruct").arg(&images).arg("--model").arg(tiny_model()).arg("-o").arg(&out);
     c.args(["--process-res", "42", "--threads", "2", "--chunk", "12", "--overlap", "4", "--no-loop-closure"]);
-    c.args(["--export", "cameras,points,gs_ply,spz,splat,depth,transforms,colmap", "--max-points", "300"]);
+    c.args(["--export", "cameras,points,gs_ply,spz,splat,depth,transforms,colmap,glb", "--max-points", "300"]);
     let o = c.output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let g = splat_wgpu::ply::read_ply(&out.join("gaussians.ply")).unwrap();
@@ -316,6 +316,12 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
     let header = String::from_utf8_lossy(&ply[..200]).to_string();
     let count: usize = header.split("element vertex ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap();
     assert!((1..=300).contains(&count), "{count} points");
+    // scene.glb: the merged cloud and one frustum (8 segments, 16 vertices) per frame
+    let bytes = std::fs::read(out.join("scene.glb")).unwrap();
+    let (doc, bin) = common::read_glb(&bytes);
+    let prim = |m: usize| doc["meshes"][m]["primitives"][0]["attributes"]["POSITION"].as_u64().unwrap() as usize;
+    assert_eq!(common::glb_accessor(&doc, bin, prim(0)).1, count, "the glb's points are points.ply's");
+    assert_eq!(common::glb_accessor(&doc, bin, prim(1)).1, 16 * 30);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -347,6 +353,7 @@ fn a_streamed_colmap_model_joins_frames_across_chunk_owners_and_bundle_adjusts()
         depth: false,
         transforms: false,
         colmap: true,
+        glb: false,
         max_points: 1000,
         export: ExportOptions { seed: 0, colmap_text: true },
     };

@@ -9,7 +9,6 @@ use std::sync::OnceLock;
 use nodrift3r::export::{glb, gaussians::selected_indices, parse_formats, splat, spz};
 use nodrift3r::pipeline::{ComputeDevice, Engine, ReconstructOptions};
 use nodrift3r::prediction::Prediction;
-use serde_json::Value;
 use splat_wgpu::{Gaussians, SH_C0};
 
 mod common;
@@ -71,26 +70,6 @@ fn gaussian_ply_keeps_every_sh_band_in_channel_major_order() {
     assert!(text.contains("property float f_rest_23\n") && !text.contains("f_rest_24"));
 }
 
-/// A GLB's JSON and BIN chunks, after checking its framing.
-fn read_glb(bytes: &[u8]) -> (Value, &[u8]) {
-    let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap()) as usize;
-    assert_eq!((&bytes[..4], u32_at(4), u32_at(8)), (&b"glTF"[..], 2, bytes.len()));
-    let json_len = u32_at(12);
-    assert_eq!((&bytes[16..20], json_len % 4), (&b"JSON"[..], 0));
-    let doc: Value = serde_json::from_slice(&bytes[20..20 + json_len]).unwrap();
-    let bin_at = 20 + json_len;
-    assert_eq!(&bytes[bin_at + 4..bin_at + 8], b"BIN\0");
-    (doc, &bytes[bin_at + 8..bin_at + 8 + u32_at(bin_at)])
-}
-
-/// The bytes of accessor `a` (tightly packed, as the writer lays them out).
-fn accessor<'a>(doc: &Value, bin: &'a [u8], a: usize) -> (&'a [u8], usize) {
-    let acc = &doc["accessors"][a];
-    let view = &doc["bufferViews"][acc["bufferView"].as_u64().unwrap() as usize];
-    let (at, len) = (view["byteOffset"].as_u64().unwrap() as usize, view["byteLength"].as_u64().unwrap() as usize);
-    (&bin[at..at + len], acc["count"].as_u64().unwrap() as usize)
-}
-
 fn floats(b: &[u8]) -> Vec<[f32; 3]> {
     b.chunks_exact(12).map(|c| [0, 1, 2].map(|i| f32::from_le_bytes(c[4 * i..4 * i + 4].try_into().unwrap()))).collect()
 }
@@ -99,7 +78,7 @@ fn floats(b: &[u8]) -> Vec<[f32; 3]> {
 fn glb_holds_the_points_and_frusta_in_gltf_axes() {
     let (pred, dir) = exported();
     let bytes = std::fs::read(dir.join("scene.glb")).unwrap();
-    let (doc, bin) = read_glb(&bytes);
+    let (doc, bin) = common::read_glb(&bytes);
     let (xyz_cv, rgb) = ply_points(&dir.join("points.ply"));
     let a: Vec<Vec<f64>> = serde_json::from_value(doc["scenes"][0]["extras"]["world_to_gltf"].clone()).unwrap();
     let a = nalgebra::Matrix4::from_fn(|r, c| a[r][c]);
@@ -113,8 +92,8 @@ fn glb_holds_the_points_and_frusta_in_gltf_axes() {
     assert_eq!(meshes.len(), 2);
     let prim = |m: usize| &meshes[m]["primitives"][0];
     assert_eq!((prim(0)["mode"].as_u64(), prim(1)["mode"].as_u64()), (Some(0), Some(1)), "POINTS and LINES");
-    let (pos, n) = accessor(&doc, bin, prim(0)["attributes"]["POSITION"].as_u64().unwrap() as usize);
-    let (col, n_col) = accessor(&doc, bin, prim(0)["attributes"]["COLOR_0"].as_u64().unwrap() as usize);
+    let (pos, n) = common::glb_accessor(&doc, bin, prim(0)["attributes"]["POSITION"].as_u64().unwrap() as usize);
+    let (col, n_col) = common::glb_accessor(&doc, bin, prim(0)["attributes"]["COLOR_0"].as_u64().unwrap() as usize);
     assert_eq!((n, n_col), (xyz_cv.len(), xyz_cv.len()), "every point of points.ply");
     assert!(n > 100);
     let xyz = floats(pos);
@@ -133,7 +112,7 @@ fn glb_holds_the_points_and_frusta_in_gltf_axes() {
         assert_eq!((acc["min"][k].as_f64().unwrap() as f32, acc["max"][k].as_f64().unwrap() as f32), (axis[0], axis[n - 1]));
     }
     // 8 segments per camera from its centre; the first camera looks down -Z
-    let (lines, m) = accessor(&doc, bin, prim(1)["attributes"]["POSITION"].as_u64().unwrap() as usize);
+    let (lines, m) = common::glb_accessor(&doc, bin, prim(1)["attributes"]["POSITION"].as_u64().unwrap() as usize);
     assert_eq!(m, 16 * 2);
     let lines = floats(lines);
     for (v, e) in pred.extrinsics.as_ref().unwrap().iter().enumerate() {

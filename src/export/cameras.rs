@@ -21,6 +21,14 @@ pub struct CameraRecord {
     pub w2c: [[f64; 4]; 4],
 }
 
+impl CameraRecord {
+    /// The camera as the geometry code takes it: w2c `[R | t]` and the pixel intrinsics.
+    pub fn geometry(&self) -> (nalgebra::Matrix3x4<f64>, nalgebra::Matrix3<f64>) {
+        let w2c = nalgebra::Matrix3x4::from_fn(|r, c| self.w2c[r][c]);
+        (w2c, nalgebra::Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0))
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraFile {
     pub cameras: Vec<CameraRecord>,

@@ -10,7 +10,7 @@
 //! `extras.world_to_gltf` (row-major), so the glb can be mapped back onto the other exports.
 
 use anyhow::{ensure, Result};
-use nalgebra::{Matrix4, Vector3, Vector4};
+use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3, Vector4};
 use serde_json::{json, Value};
 
 use super::points::{percentile, ColoredPoints};
@@ -85,6 +85,15 @@ pub fn scene_of(pred: &Prediction, points: &ColoredPoints) -> Result<GlbScene> {
     let (Some(ext), Some(ks)) = (&pred.extrinsics, &pred.intrinsics) else {
         anyhow::bail!("this model predicts no cameras, so the glb has no common frame; drop `glb` from --export");
     };
+    let cameras: Vec<(Matrix3x4<f64>, Matrix3<f64>)> = ext.iter().copied().zip(ks.iter().copied()).collect();
+    scene_of_cameras(&cameras, pred.width, pred.height, points)
+}
+
+/// The points and the frusta of `cameras` (w2c, pixel intrinsics at `width` x `height`) in glTF axes, the first
+/// camera's frame as the glTF world (a streamed run's merged cloud and every frame's camera).
+pub fn scene_of_cameras(cameras: &[(Matrix3x4<f64>, Matrix3<f64>)], width: usize, height: usize, points: &ColoredPoints) -> Result<GlbScene> {
+    ensure!(!cameras.is_empty(), "a glb needs at least one camera");
+    let (ext, ks): (Vec<Matrix3x4<f64>>, Vec<Matrix3<f64>>) = cameras.iter().copied().unzip();
     let to4 = |e: &nalgebra::Matrix3x4<f64>| Matrix4::from_fn(|r, c| if r < 3 { e[(r, c)] } else { (c == 3) as u8 as f64 });
     let flip = Matrix4::from_diagonal(&Vector4::new(1.0, -1.0, -1.0, 1.0));
     let uncentred = flip * to4(&ext[0]);
@@ -94,8 +103,8 @@ pub fn scene_of(pred: &Prediction, points: &ColoredPoints) -> Result<GlbScene> {
     let xyz: Vec<[f32; 3]> = points.xyz.iter().map(|p| cast(transform(&world_to_gltf, Vector3::new(p[0], p[1], p[2]).cast()))).collect();
     let size = scene_scale(&xyz) * CAMERA_SIZE;
     let mut lines = Vertices::default();
-    let (w, h) = ((pred.width - 1) as f64, (pred.height - 1) as f64);
-    for (i, (e, k)) in ext.iter().zip(ks).enumerate() {
+    let (w, h) = ((width - 1) as f64, (height - 1) as f64);
+    for (i, (e, k)) in ext.iter().zip(&ks).enumerate() {
         let c2w = to4(e).try_inverse();
         let k_inv = k.try_inverse();
         let (Some(c2w), Some(k_inv)) = (c2w, k_inv) else { anyhow::bail!("camera {i} has a singular w2c or intrinsic matrix") };

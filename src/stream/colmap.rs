@@ -35,10 +35,6 @@ pub struct StreamedSparseModel {
     points: Vec<SparsePoint>,
 }
 
-fn w2c_and_k(c: &CameraRecord) -> (Matrix3x4<f64>, Matrix3<f64>) {
-    (Matrix3x4::from_fn(|r, k| c.w2c[r][k]), Matrix3::new(c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0))
-}
-
 impl StreamedSparseModel {
     /// An empty model for a sequence of `frames` frames.
     pub fn new(frames: usize, seed: u64) -> Self {
@@ -72,7 +68,7 @@ impl StreamedSparseModel {
             .zip(&conf)
             .map(|(&d, &c)| if c as f64 >= thr && d.is_finite() && d > 0.0 { (d as f64 * scale) as f32 } else { f32::NAN })
             .collect();
-        let geometry: Vec<(Matrix3x4<f64>, Matrix3<f64>)> = range.clone().map(|f| w2c_and_k(&cameras[f])).collect();
+        let geometry: Vec<(Matrix3x4<f64>, Matrix3<f64>)> = range.clone().map(|f| cameras[f].geometry()).collect();
         let views: Vec<ViewGeometry> = geometry
             .iter()
             .zip(depth.chunks_exact(n))

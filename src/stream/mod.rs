@@ -88,13 +88,13 @@ pub struct StreamRequest {
 pub fn stream_outputs(formats: &[ExportFormat], max_points: usize, export: ExportOptions) -> Result<StreamOutputs> {
     let unsupported: Vec<&str> = formats
         .iter()
-        .filter(|f| !matches!(f, ExportFormat::Cameras | ExportFormat::Points | ExportFormat::Gaussians | ExportFormat::Spz | ExportFormat::Splat | ExportFormat::Depth | ExportFormat::Transforms | ExportFormat::Colmap))
+        .filter(|f| !matches!(f, ExportFormat::Cameras | ExportFormat::Points | ExportFormat::Gaussians | ExportFormat::Spz | ExportFormat::Splat | ExportFormat::Depth | ExportFormat::Transforms | ExportFormat::Colmap | ExportFormat::Glb))
         .map(|f| f.name())
         .collect();
     if !unsupported.is_empty() {
         bail!(
-            "a streamed run writes cameras, points, gs_ply, spz, splat, depth, colmap and transforms for the whole sequence; drop {} from \
-             --export (single-pass runs, up to --chunk frames, write every format)",
+            "a streamed run writes cameras, points, gs_ply, spz, splat, glb, depth, colmap and transforms for the whole sequence; drop {} \
+             from --export (npz holds every view's arrays in one file; `depth`, `points` and `cameras` hold them per frame)",
             unsupported.join(", ")
         );
     }
@@ -107,6 +107,7 @@ pub fn stream_outputs(formats: &[ExportFormat], max_points: usize, export: Expor
         depth: formats.contains(&ExportFormat::Depth),
         transforms: formats.contains(&ExportFormat::Transforms),
         colmap: formats.contains(&ExportFormat::Colmap),
+        glb: formats.contains(&ExportFormat::Glb),
         max_points,
         export,
     })

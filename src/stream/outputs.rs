@@ -1,7 +1,8 @@
 //! What a streamed run writes for the whole sequence: `cameras.json` (every frame, in the world frame of the first
 //! chunk, loop-closed when loops were accepted), `points.ply` (voxel-downsampled, at most `max_points`),
 //! `gaussians.ply` for models with Gaussians (each frame's from the chunk that owns it), `transforms/` (nerfstudio),
-//! `colmap/` (images + `sparse/0` with multi-view tracks, [`super::colmap`]), and `stream.json` (chunks,
+//! `colmap/` (images + `sparse/0` with multi-view tracks, [`super::colmap`]), `scene.glb` (the merged cloud and
+//! every frame's frustum), and `stream.json` (chunks,
 //! links with their residuals, loops found and accepted). The points and Gaussians come from a second pass over the
 //! chunk files, one chunk in memory at a time.
 
@@ -19,6 +20,7 @@ use super::store::ChunkStore;
 use crate::atomic_file::write_atomically;
 use crate::export::cameras::{CameraFile, CameraRecord};
 use crate::export::gaussians::selected_indices;
+use crate::export::glb;
 use crate::export::points::{conf_threshold, points_ply_bytes, ColoredPoints, PointsOptions};
 use crate::export::posed_scene::image_name;
 use crate::export::scene_files::transforms_json;
@@ -41,6 +43,8 @@ pub struct StreamOutputs {
     pub transforms: bool,
     /// `colmap/`: every frame's processed image and `sparse/0` (binary, plus text with `export.colmap_text`)
     pub colmap: bool,
+    /// `scene.glb`: the merged cloud and every frame's camera frustum
+    pub glb: bool,
     pub max_points: usize,
     pub export: crate::export::ExportOptions,
 }
@@ -158,7 +162,7 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
     }
     let (transforms_dir, colmap_dir) = (out.join("transforms"), out.join("colmap"));
     let cameras = camera_file(result, names).cameras;
-    if what.points || what.gaussians || what.spz || what.splat || what.depth || what.transforms || what.colmap {
+    if what.points || what.gaussians || what.spz || what.splat || what.depth || what.transforms || what.colmap || what.glb {
         let transforms = result.transforms();
         let mut cloud = None;
         let mut sparse = what.colmap.then(|| StreamedSparseModel::new(names.len(), what.export.seed));
@@ -182,7 +186,7 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
                     written.push(crate::export::depth_npy(&out.join("depth"), &names[r.start + j], d, h, w, transforms[c].scale)?);
                 }
             }
-            if what.points || what.transforms {
+            if what.points || what.transforms || what.glb {
                 add_points(&mut cloud, &pred, &frames, &transforms[c], what.max_points)?;
             }
             if let Some(w) = writer.as_mut() {
@@ -191,12 +195,21 @@ pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore
         }
         if let Some(cloud) = cloud {
             let (xyz, rgb) = cloud.points();
-            let bytes = points_ply_bytes(&ColoredPoints { xyz, rgb, pixel: Vec::new() });
+            let merged = ColoredPoints { xyz, rgb, pixel: Vec::new() };
+            let bytes = points_ply_bytes(&merged);
             for (on, p) in [(what.points, out.join("points.ply")), (what.transforms, transforms_dir.join("sparse_pc.ply"))] {
                 if on {
                     write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
                     written.push(p);
                 }
+            }
+            if what.glb {
+                let (w, h) = result.image_size;
+                let geometry: Vec<_> = cameras.iter().map(|c| c.geometry()).collect();
+                let glb = glb::to_glb_bytes(&glb::scene_of_cameras(&geometry, w, h, &merged)?)?;
+                let p = out.join("scene.glb");
+                write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &glb)?))?;
+                written.push(p);
             }
         }
         if what.transforms {

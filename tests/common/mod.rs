@@ -112,3 +112,23 @@ pub fn tools_python() -> PathBuf {
     assert!(ok, "{} cannot import pycolmap, plyfile and numpy: run scripts/fetch_readback_tools.sh first", python.display());
     python
 }
+
+/// A GLB's JSON and BIN chunks, after checking its framing.
+pub fn read_glb(bytes: &[u8]) -> (serde_json::Value, &[u8]) {
+    let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap()) as usize;
+    assert_eq!((&bytes[..4], u32_at(4), u32_at(8)), (&b"glTF"[..], 2, bytes.len()));
+    let json_len = u32_at(12);
+    assert_eq!((&bytes[16..20], json_len % 4), (&b"JSON"[..], 0));
+    let doc: serde_json::Value = serde_json::from_slice(&bytes[20..20 + json_len]).unwrap();
+    let bin_at = 20 + json_len;
+    assert_eq!(&bytes[bin_at + 4..bin_at + 8], b"BIN\0");
+    (doc, &bytes[bin_at + 8..bin_at + 8 + u32_at(bin_at)])
+}
+
+/// The bytes of accessor `a` (tightly packed, as the writer lays them out).
+pub fn glb_accessor<'a>(doc: &serde_json::Value, bin: &'a [u8], a: usize) -> (&'a [u8], usize) {
+    let acc = &doc["accessors"][a];
+    let view = &doc["bufferViews"][acc["bufferView"].as_u64().unwrap() as usize];
+    let (at, len) = (view["byteOffset"].as_u64().unwrap() as usize, view["byteLength"].as_u64().unwrap() as usize);
+    (&bin[at..at + len], acc["count"].as_u64().unwrap() as usize)
+}

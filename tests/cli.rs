@@ -301,7 +301,10 @@ fn bench_ops_times_every_piece_of_a_block() {
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let out = String::from_utf8_lossy(&o.stdout);
-    let pieces = ["block per view", "block across views", "qkv", "proj", "fc1", "fc2", "gelu", "layernorm", "attention per view", "attention across views"];
+    let pieces = [
+        "block per view", "block across views", "qkv", "proj", "fc1", "fc2", "qkv q8_0 (candle)", "fc1 q8_0 (candle)", "gelu", "layernorm",
+        "attention per view", "attention across views",
+    ];
     let lines: Vec<&str> = out.lines().collect();
     assert_eq!(lines.len(), pieces.len(), "{out}");
     for (line, piece) in lines.iter().zip(pieces) {

@@ -34,10 +34,10 @@ from PIL import Image
 import gsplat
 from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci, _spherical_harmonics
 
+from tile_blend import ALPHA_MIN, TILE, blend, pixel_centres
+
 FIX = os.path.join(os.path.dirname(__file__), "..", "fixtures", "motorcycle")
 SH_C0 = 0.28209479177387814
-TILE = 16
-ALPHA_MIN, ALPHA_MAX, T_MIN = np.float32(1.0 / 255.0).item(), 0.999, 1e-4
 TILES_PER_CHUNK = 16
 
 
@@ -112,8 +112,7 @@ def composite(means2d, conics, opac, colors, depths, flat, tile_counts, tw, th, 
     """Composites tile chunks; with `go` it also back-propagates each chunk's part of sum(go * rgb)."""
     offsets = torch.cumsum(tile_counts, 0) - tile_counts
     rgb = torch.zeros(th * TILE, tw * TILE, 3)
-    py, px = torch.meshgrid(torch.arange(TILE), torch.arange(TILE), indexing="ij")
-    py, px = py.reshape(-1).float() + 0.5, px.reshape(-1).float() + 0.5
+    px, py = pixel_centres()
     if go is not None:
         gpad = torch.zeros(th * TILE, tw * TILE, 3)
         gpad[:H, :W] = go
@@ -129,17 +128,8 @@ def composite(means2d, conics, opac, colors, depths, flat, tile_counts, tw, th, 
         ids = flat[(off[:, None] + j[None, :]).clamp_max(len(flat) - 1) * present]
         tx, ty = (tiles % tw).float() * TILE, (tiles // tw).float() * TILE
         with torch.enable_grad() if go is not None else torch.no_grad():
-            m, q, o, col = means2d[ids], conics[ids], opac[ids], colors[ids]  # [B, L, ...]
-            dx = m[:, None, :, 0] - (tx[:, None, None] + px[None, :, None])  # [B, 256, L]
-            dy = m[:, None, :, 1] - (ty[:, None, None] + py[None, :, None])
-            sig = 0.5 * (q[:, None, :, 0] * dx * dx + q[:, None, :, 2] * dy * dy) + q[:, None, :, 1] * dx * dy
-            alpha = torch.clamp_max(o[:, None, :] * torch.exp(-sig), ALPHA_MAX)
-            alpha = torch.where((sig >= 0) & (alpha >= ALPHA_MIN) & present[:, None, :], alpha, torch.zeros(()))
-            t_incl = torch.cumprod(1 - alpha, -1)
-            keep = torch.cumsum((t_incl <= T_MIN).int(), -1) == 0  # before the stopping Gaussian
-            t_excl = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], -1)
-            wgt = torch.where(keep, alpha * t_excl, torch.zeros(()))
-            t_final = torch.where(keep, 1 - alpha, torch.ones(())).prod(-1)
+            wgt, t_final = blend(means2d[ids], conics[ids], opac[ids], tx, ty, px, py, present)
+            col = colors[ids]
             out = torch.einsum("bpl,blc->bpc", wgt, col) + t_final[..., None] * bg
             img = out.reshape(-1, TILE, TILE, 3)
             if go is not None:

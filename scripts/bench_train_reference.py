@@ -27,9 +27,8 @@ What is built (src/bench.rs `run_train_step`, src/model/rgc.rs, src/train/object
   - the context views rendered by gsplat's rules in torch (splat-wgpu's defaults: eps2d 0.3, near 0.01, 3.33-sigma
     opacity-aware extent, Jacobian clamp 0.3, alpha in [1/255, 0.999], stop at T <= 1e-4, black background, 16x16
     tiles, tile lists trimmed by splat-wgpu's `tile_hit`): the projection is vectorised torch (autograd), the
-    compositor is scripts/bench_gsplat_rules.py's padded per-tile-chunk compositor, reproduced here (that script
-    imports gsplat at module level and the reference venv has no gsplat) as an autograd Function whose backward
-    recomputes each tile chunk (our CPU rasterizer keeps its forward state instead). gsplat has no CPU rasterizer,
+    compositor runs padded chunks of tiles through tile_blend.py's rules (shared with bench_gsplat_rules.py, which
+    needs gsplat itself; the reference venv has none) as an autograd Function whose backward recomputes each chunk (our CPU rasterizer keeps its forward state instead). gsplat has no CPU rasterizer,
     so this stage times a torch emulation of the rules, not a production CPU renderer;
   - loss L_rgb on the context views: MSE + 0.05 LPIPS-VGG (our `LossWeights::default()`); L_cam and L_ray are off
     as in ours (no ground-truth poses or rays). LPIPS: the official v0.1 VGG16 + linear heads, loaded from
@@ -74,15 +73,15 @@ from depth_anything_3.api import DepthAnything3
 from depth_anything_3.model.gsdpt import GSDPT
 from depth_anything_3.model.utils.transform import pose_encoding_to_extri_intri
 
+from tile_blend import ALPHA_MIN, TILE, blend, pixel_centres
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 SH_C0 = 0.28209479177387814
 MAX_LOG_SCALE = 20.0
 LOSS_MSE, LOSS_LPIPS = 1.0, 0.05
-# splat-wgpu RenderOptions::default()
-TILE = 16
+# splat-wgpu RenderOptions::default() (tile size and alpha rules: tile_blend.py)
 EPS2D, NEAR, FAR = 0.3, 0.01, 1e10
-ALPHA_MIN, ALPHA_MAX, T_MIN = float(torch.tensor(1.0 / 255.0, dtype=torch.float32)), 0.999, 1e-4
 EXTENT_SIGMA, JACOBIAN_CLAMP = 3.33, 0.3
 # compositor chunks: at most this many elements in one [tiles, 256 pixels, list] tensor
 CHUNK_ELEMS = 1 << 22
@@ -345,13 +344,11 @@ class TilePlan:
 
 
 def _composite(xy, conic, opac, color, plan, go=None):
-    """bench_gsplat_rules.py's compositor (gsplat's rules): sigma < 0 and alpha < 1/255 skipped,
-    alpha = min(0.999, o exp(-sigma)), stop when T (1 - alpha) <= 1e-4 (that Gaussian excluded), black background.
+    """gsplat's rules (tile_blend.py, shared with bench_gsplat_rules.py) over the plan's tile chunks, black background.
     With `go` each chunk's graph is back-propagated at once into the (leaf) inputs."""
     tw, th = plan.tw, plan.th
     tiles_img = torch.zeros(tw * th, TILE, TILE, 3)
-    py, px = torch.meshgrid(torch.arange(TILE), torch.arange(TILE), indexing="ij")
-    py, px = py.reshape(-1).float() + 0.5, px.reshape(-1).float() + 0.5
+    px, py = pixel_centres()
     if go is not None:
         gpad = torch.zeros(th * TILE, tw * TILE, 3)
         gpad[:plan.height, :plan.width] = go
@@ -364,16 +361,8 @@ def _composite(xy, conic, opac, color, plan, go=None):
         ids = plan.flat[(off[:, None] + j[None, :]).clamp_max(len(plan.flat) - 1)] * present
         tx, ty = (tiles % tw).float() * TILE, (tiles // tw).float() * TILE
         with torch.enable_grad() if go is not None else torch.no_grad():
-            m, q, o, col = xy[ids], conic[ids], opac[ids], color[ids]  # [B, L, ...]
-            dx = m[:, None, :, 0] - (tx[:, None, None] + px[None, :, None])  # [B, 256, L]
-            dy = m[:, None, :, 1] - (ty[:, None, None] + py[None, :, None])
-            sig = 0.5 * (q[:, None, :, 0] * dx * dx + q[:, None, :, 2] * dy * dy) + q[:, None, :, 1] * dx * dy
-            alpha = torch.clamp_max(o[:, None, :] * torch.exp(-sig), ALPHA_MAX)
-            alpha = torch.where((sig >= 0) & (alpha >= ALPHA_MIN) & present[:, None, :], alpha, torch.zeros(()))
-            t_incl = torch.cumprod(1 - alpha, -1)
-            keep = torch.cumsum((t_incl <= T_MIN).int(), -1) == 0  # before the stopping Gaussian
-            t_excl = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], -1)
-            wgt = torch.where(keep, alpha * t_excl, torch.zeros(()))
+            wgt, _ = blend(xy[ids], conic[ids], opac[ids], tx, ty, px, py, present)
+            col = color[ids]
             img = torch.einsum("bpl,blc->bpc", wgt, col).reshape(-1, TILE, TILE, 3)  # + T_final * black
             if go is not None:
                 (img * go_tiles[tiles]).sum().backward()

@@ -280,12 +280,7 @@ fn colmap_tracks_join_the_views_of_an_exact_scene_and_bundle_adjust() {
         std::fs::write(path, bytes).unwrap();
     }
     let model = dir.join("colmap/sparse/0");
-    let pts = colmap::read_points3d(&dir.join("colmap")).unwrap();
-    let text = temp_dir("tracks-text");
-    for f in ["cameras.txt", "images.txt", "points3D.txt"] {
-        std::fs::copy(model.join(f), text.join(f)).unwrap();
-    }
-    assert_eq!(colmap::read_points3d(&text).unwrap(), pts, "text and binary points3D differ");
+    let pts = common::colmap_points_text_equals_binary(&dir.join("colmap"), "tracks-text");
 
     // the truth: the room is convex and the cameras are inside it, so a point is seen by exactly the views it lies
     // in front of and projects into (the grid hull the bilinear lookup covers); only pixels beside the open front,
@@ -324,29 +319,7 @@ fn colmap_tracks_join_the_views_of_an_exact_scene_and_bundle_adjust() {
     assert!(recall > 0.98, "the 1 % depth check drops true observations: recall {recall}");
     assert!(mean > 2.0, "mean track {mean}");
 
-    let report = dir.join("ba.json");
-    let o = Command::new(tools_python()).arg(repo("scripts/colmap_tracks_ba.py")).arg(&model).arg(&report).output().unwrap();
-    assert!(o.status.success(), "pycolmap BA failed: {}", String::from_utf8_lossy(&o.stderr));
-    let r: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
-    eprintln!("{}", serde_json::to_string_pretty(&r).unwrap());
-    let t = &r["tracks"];
-    assert_eq!((t["points"].as_u64(), t["observations"].as_u64()), (Some(pts.len() as u64), Some(seen as u64)));
-    assert!(t["min_track_length"].as_u64() >= Some(2) && f(&t["mean_track_length"]) > 2.0, "{t}");
-    assert!(f(&t["max_reprojection_px"]) < 1e-3, "{t}");
-    // as exported: every observation is the point's projection, so BA has nothing to undo and must not drift
-    let a = &r["as_exported"];
-    let (before, after) = (f(&a["mean_reprojection_px_before"]), f(&a["mean_reprojection_px_after"]));
-    // (both are the f32 points' round-off, ~1e-7 px; BA moves it by as much)
-    assert!(before < 1e-5 && after <= before + 1e-6, "{a}");
-    assert!(f(&a["pose_change"]["max_rotation_deg"]) < 1e-3 && f(&a["pose_change"]["max_centre_distance"]) < 1e-4, "{a}");
-    // perturbed: the tracks tie the moved cameras to the two held ones, so BA converges back to the exported poses
-    let p = &r["perturbed"];
-    assert!(p["termination"] == "CONVERGENCE" && p["usable"] == true, "{p}");
-    let (before, after) = (f(&p["mean_reprojection_px_before"]), f(&p["mean_reprojection_px_after"]));
-    assert!(before > 1.0 && after < 1e-2, "{p}");
-    assert!(f(&p["pose_offset_before"]["max_rotation_deg"]) > 0.9, "{p}");
-    let spread = f(&p["camera_spread"]);
-    assert!(f(&p["pose_offset_after"]["max_rotation_deg"]) < 0.01 && f(&p["pose_offset_after"]["max_centre_distance"]) < 1e-3 * spread, "{p}");
+    common::assert_bundle_adjustment_uses_the_tracks(&model, &pts, &dir.join("ba.json"));
 }
 
 /// One view has nothing to bundle-adjust: its model keeps every lifted point, each with its one observation.

@@ -331,7 +331,6 @@ fn streamed_gaussians_and_points_cover_the_sequence_within_their_bounds() {
 /// `scripts/colmap_tracks_ba.py`) uses them: the exported model stays put, perturbed cameras come back.
 #[test]
 fn a_streamed_colmap_model_joins_frames_across_chunk_owners_and_bundle_adjusts() {
-    use nodrift3r::data::formats::colmap;
     use nodrift3r::export::ExportOptions;
     use nodrift3r::stream::outputs::{write_outputs, StreamOutputs};
     use nodrift3r::stream::store::ChunkStore;
@@ -368,13 +367,7 @@ fn a_streamed_colmap_model_joins_frames_across_chunk_owners_and_bundle_adjusts()
         assert!(f.image.is_file(), "{}", f.image.display());
         assert!((0..4).all(|i| (0..4).all(|k| (f.w2c[(i, k)] - cam.w2c[i][k]).abs() < 1e-9)), "{}", f.name);
     }
-    let model = out.join("colmap/sparse/0");
-    let pts = colmap::read_points3d(&out.join("colmap")).unwrap();
-    let text = temp_dir("stream-colmap-text");
-    for f in ["cameras.txt", "images.txt", "points3D.txt"] {
-        std::fs::copy(model.join(f), text.join(f)).unwrap();
-    }
-    assert_eq!(colmap::read_points3d(&text).unwrap(), pts, "text and binary points3D differ");
+    let pts = common::colmap_points_text_equals_binary(&out.join("colmap"), "stream-colmap-text");
 
     // every track stays inside one chunk (the chunk whose depth confirmed it), has two views or more, and many
     // join frames that different chunks own (the overlaps tie the chunks together)
@@ -393,27 +386,6 @@ fn a_streamed_colmap_model_joins_frames_across_chunk_owners_and_bundle_adjusts()
     assert!(pts.len() > 5000 && mean > 3.0, "{} points, mean track {mean}", pts.len());
     assert!(across * 2 > pts.len(), "{across} of {} points join frames of different owners", pts.len());
 
-    let report = dir.join("ba.json");
-    let o = std::process::Command::new(common::tools_python())
-        .arg(common::cli::repo("scripts/colmap_tracks_ba.py"))
-        .arg(&model)
-        .arg(&report)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "pycolmap BA failed: {}", String::from_utf8_lossy(&o.stderr));
-    let rep: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
-    eprintln!("{}", serde_json::to_string_pretty(&rep).unwrap());
-    let f = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"));
-    assert!(f(&rep["tracks"]["max_reprojection_px"]) < 1e-3, "{}", rep["tracks"]);
-    let a = &rep["as_exported"];
-    let (before, after) = (f(&a["mean_reprojection_px_before"]), f(&a["mean_reprojection_px_after"]));
-    assert!(before < 1e-4 && after <= before + 1e-6, "{a}");
-    assert!(f(&a["pose_change"]["max_rotation_deg"]) < 1e-3, "{a}");
-    let p = &rep["perturbed"];
-    assert!(p["termination"] == "CONVERGENCE" && p["usable"] == true, "{p}");
-    let (before, after) = (f(&p["mean_reprojection_px_before"]), f(&p["mean_reprojection_px_after"]));
-    assert!(before > 1.0 && after < 1e-2, "{p}");
-    assert!(f(&p["pose_offset_after"]["max_rotation_deg"]) < 0.01, "{p}");
+    common::assert_bundle_adjustment_uses_the_tracks(&out.join("colmap/sparse/0"), &pts, &dir.join("ba.json"));
     let _ = std::fs::remove_dir_all(&dir);
-    let _ = std::fs::remove_dir_all(&text);
 }

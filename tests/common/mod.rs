@@ -132,3 +132,48 @@ pub fn glb_accessor<'a>(doc: &serde_json::Value, bin: &'a [u8], a: usize) -> (&'
     let (at, len) = (view["byteOffset"].as_u64().unwrap() as usize, view["byteLength"].as_u64().unwrap() as usize);
     (&bin[at..at + len], acc["count"].as_u64().unwrap() as usize)
 }
+
+/// A COLMAP model's points (`colmap_dir` holds `sparse/0` with binary and text files), read from the binary files and
+/// again from the text ones alone (copied into a scratch folder `tag`, so the reader cannot prefer the binary ones):
+/// both must agree.
+pub fn colmap_points_text_equals_binary(colmap_dir: &Path, tag: &str) -> Vec<nodrift3r::data::formats::colmap::Point3D> {
+    use nodrift3r::data::formats::colmap::read_points3d;
+    let pts = read_points3d(colmap_dir).unwrap();
+    let text = cli::temp_dir(tag);
+    for f in ["cameras.txt", "images.txt", "points3D.txt"] {
+        std::fs::copy(colmap_dir.join("sparse/0").join(f), text.join(f)).unwrap();
+    }
+    assert_eq!(read_points3d(&text).unwrap(), pts, "text and binary points3D differ");
+    let _ = std::fs::remove_dir_all(&text);
+    pts
+}
+
+/// Bundle-adjusts the COLMAP model `model` (a `sparse/0` folder whose points are `pts`) with pycolmap
+/// (`scripts/colmap_tracks_ba.py`, report written to `report`) and checks what multi-view tracks give BA: pycolmap
+/// sees the same points and observations, every observation is the point's projection; as exported BA has nothing
+/// to undo and must not drift; with poses and points perturbed, the tracks tie the moved cameras to the two held ones
+/// and BA converges back to the exported poses.
+pub fn assert_bundle_adjustment_uses_the_tracks(model: &Path, pts: &[nodrift3r::data::formats::colmap::Point3D], report: &Path) {
+    let o = Command::new(tools_python()).arg(cli::repo("scripts/colmap_tracks_ba.py")).arg(model).arg(report).output().unwrap();
+    assert!(o.status.success(), "pycolmap BA failed: {}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(report).unwrap()).unwrap();
+    eprintln!("{}", serde_json::to_string_pretty(&r).unwrap());
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"));
+    let t = &r["tracks"];
+    let observations: usize = pts.iter().map(|p| p.track.len()).sum();
+    assert_eq!((t["points"].as_u64(), t["observations"].as_u64()), (Some(pts.len() as u64), Some(observations as u64)));
+    assert!(t["min_track_length"].as_u64() >= Some(2) && f(&t["mean_track_length"]) > 2.0, "{t}");
+    assert!(f(&t["max_reprojection_px"]) < 1e-3, "{t}");
+    let a = &r["as_exported"];
+    let (before, after) = (f(&a["mean_reprojection_px_before"]), f(&a["mean_reprojection_px_after"]));
+    // (both are the f32 points' round-off, ~1e-7 px; BA moves it by as much)
+    assert!(before < 1e-5 && after <= before + 1e-6, "{a}");
+    assert!(f(&a["pose_change"]["max_rotation_deg"]) < 1e-3 && f(&a["pose_change"]["max_centre_distance"]) < 1e-4, "{a}");
+    let p = &r["perturbed"];
+    assert!(p["termination"] == "CONVERGENCE" && p["usable"] == true, "{p}");
+    let (before, after) = (f(&p["mean_reprojection_px_before"]), f(&p["mean_reprojection_px_after"]));
+    assert!(before > 1.0 && after < 1e-2, "{p}");
+    assert!(f(&p["pose_offset_before"]["max_rotation_deg"]) > 0.9, "{p}");
+    let spread = f(&p["camera_spread"]);
+    assert!(f(&p["pose_offset_after"]["max_rotation_deg"]) < 0.01 && f(&p["pose_offset_after"]["max_centre_distance"]) < 1e-3 * spread, "{p}");
+}

@@ -28,8 +28,9 @@ What is built (src/bench.rs `run_train_step`, src/model/rgc.rs, src/train/object
     opacity-aware extent, Jacobian clamp 0.3, alpha in [1/255, 0.999], stop at T <= 1e-4, black background, 16x16
     tiles, tile lists trimmed by splat-wgpu's `tile_hit`): the projection is vectorised torch (autograd), the
     compositor runs padded chunks of tiles through tile_blend.py's rules (shared with bench_gsplat_rules.py, which
-    needs gsplat itself; the reference venv has none) as an autograd Function whose backward recomputes each chunk (our CPU rasterizer keeps its forward state instead). gsplat has no CPU rasterizer,
-    so this stage times a torch emulation of the rules, not a production CPU renderer;
+    needs gsplat itself; the reference venv has none) as an autograd Function whose backward recomputes each chunk
+    (our CPU rasterizer keeps its forward state instead). gsplat has no CPU rasterizer, so this stage times a torch
+    emulation of the rules, not a production CPU renderer;
   - loss L_rgb on the context views: MSE + 0.05 LPIPS-VGG (our `LossWeights::default()`); L_cam and L_ray are off
     as in ours (no ground-truth poses or rays). LPIPS: the official v0.1 VGG16 + linear heads, loaded from
     vgg.safetensors in our LPIPS folder ($NODRIFT3R_LPIPS_DIR, else $XDG_CACHE_HOME/nodrift3r/lpips, else

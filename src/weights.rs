@@ -137,9 +137,9 @@ impl FileTensors {
         let tensors: BTreeMap<String, safetensors::tensor::TensorInfo> = meta.tensors().into_iter().map(|(k, v)| (k, v.clone())).collect();
         for (name, info) in &tensors {
             let (start, end) = info.data_offsets;
-            let bytes = info.shape.iter().product::<usize>() * info.dtype.bitsize() / 8;
+            let bytes = info.shape.iter().try_fold(info.dtype.bitsize(), |b, &d| b.checked_mul(d)).map(|bits| bits / 8);
             anyhow::ensure!(
-                start <= end && end as u64 <= data_len && end - start == bytes,
+                start <= end && end as u64 <= data_len && Some(end - start) == bytes,
                 "{}: tensor `{name}` ({:?} {:?}) claims bytes {start}..{end} of {data_len}: the file is truncated or damaged",
                 path.display(),
                 info.dtype,
@@ -563,6 +563,14 @@ mod file_tests {
         assert!(e.contains("w.safetensors") && e.contains("truncated"), "{e}");
         std::fs::write(&file, &bytes[..6]).unwrap();
         assert!(format!("{:#}", StrictSafetensors::open(&file).err().unwrap()).contains("too short"));
+        // a shape whose byte count overflows is a damaged file, not a panic
+        let header = br#"{"w":{"dtype":"F32","shape":[4611686018427387904,8],"data_offsets":[0,4]}}"#;
+        let mut damaged = (header.len() as u64).to_le_bytes().to_vec();
+        damaged.extend_from_slice(header);
+        damaged.extend_from_slice(&[0; 4]);
+        std::fs::write(&file, &damaged).unwrap();
+        let e = format!("{:#}", StrictSafetensors::open(&file).err().unwrap());
+        assert!(e.contains("w.safetensors is not a readable safetensors file"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

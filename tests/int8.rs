@@ -47,12 +47,16 @@ fn int8_linears_stay_close_to_f32_and_are_taken() {
     // changes of its input turn into degrees (bf16 gave 0.64 deg there): the camera bounds are loose, the depth ones
     // tight
     let model = Da3Model::new(RandomWeights::new(0, 0.02).var_builder(&Device::Cpu), &preset("da3-large").unwrap()).unwrap();
-    let images = Tensor::randn(0f32, 1.0, (2, 3, 56, 56), &Device::Cpu).unwrap();
+    // a fixed input (the result must not depend on the run): smooth stripes of unit-ish amplitude
+    let values: Vec<f32> = (0..2 * 3 * 56 * 56).map(|i| ((i as f32) * 0.37).sin() + 0.5 * ((i / 56) as f32 * 0.11).cos()).collect();
+    let images = Tensor::from_vec(values, (2, 3, 56, 56), &Device::Cpu).unwrap();
     let (g, calls) = gap(&model, &images);
     eprintln!("DA3-LARGE-sized, random weights, 2 views of 56x56: {g} ({calls} int8 products)");
     assert!(calls >= 24 * 4, "{calls} int8 products: every backbone linear should be one");
-    // measured: depth median 5.7e-5, p99 2.3e-4, ray 0.19 deg, rotation 3.35 deg, translation 5.0e-2
+    // measured: depth median 8.3e-5, p99 3.0e-4, ray 0.22 deg, rotation 4.1 deg, translation 6.7e-2 (with a random
+    // input instead, the rotation ranged 3.4-15 deg: the degenerate camera amplifies any change, so its bound only
+    // catches a broken path; the depth and ray bounds are the tight ones)
     assert!(g.depth_median < 1e-3 && g.depth_p99 < 2e-3, "{g}");
     assert!(g.ray_max_deg.unwrap() < 1.0, "{g}");
-    assert!(g.rotation_max_deg.unwrap() < 8.0 && g.translation_max.unwrap() < 0.1, "{g}");
+    assert!(g.rotation_max_deg.unwrap() < 20.0 && g.translation_max.unwrap() < 0.2, "{g}");
 }

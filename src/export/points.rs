@@ -65,15 +65,21 @@ pub fn colored_points(pred: &Prediction, opts: &PointsOptions) -> Result<Colored
             }
         }
     }
-    if out.xyz.len() > opts.max_points {
-        let mut rng = StdRng::seed_from_u64(opts.seed);
-        let mut keep = sample(&mut rng, out.xyz.len(), opts.max_points).into_vec();
-        keep.sort_unstable();
+    if let Some(keep) = subsample(out.xyz.len(), opts.max_points, opts.seed) {
         out.xyz = keep.iter().map(|&k| out.xyz[k]).collect();
         out.rgb = keep.iter().map(|&k| out.rgb[k]).collect();
         out.pixel = keep.iter().map(|&k| out.pixel[k]).collect();
     }
     Ok(out)
+}
+
+/// A seeded uniform subsample of `n` items down to `max`, as increasing indices; `None` when all `n` fit.
+pub fn subsample(n: usize, max: usize, seed: u64) -> Option<Vec<usize>> {
+    (n > max).then(|| {
+        let mut keep = sample(&mut StdRng::seed_from_u64(seed), n, max).into_vec();
+        keep.sort_unstable();
+        keep
+    })
 }
 
 /// Binary little-endian PLY with float x/y/z and uchar red/green/blue.

@@ -96,11 +96,7 @@ pub fn colmap_files(pred: &Prediction, seed: u64, text: bool) -> Result<Payload>
         .map(|((xyz, rgb), track)| SparsePoint { xyz: xyz.map(f64::from), rgb: *rgb, track })
         .collect();
     let model = SparseModel { cameras: &cams, image_names: cams.iter().map(image_name).collect(), points };
-    let mut files: Vec<_> = model.binary()?.into_iter().collect();
-    if text {
-        files.extend(model.text()?);
-    }
-    let mut out: Payload = files.into_iter().map(|(name, b)| (PathBuf::from("colmap/sparse/0").join(name), b)).collect();
+    let mut out: Payload = model.files(text)?.into_iter().map(|(name, b)| (PathBuf::from("colmap/sparse/0").join(name), b)).collect();
     out.extend(image_files(pred, &cams, "colmap")?);
     Ok(out)
 }

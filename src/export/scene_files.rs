@@ -100,6 +100,15 @@ impl SparseModel<'_> {
         (colmap_qvec(&r), [m[(0, 3)], m[(1, 3)], m[(2, 3)]])
     }
 
+    /// The binary files, plus the text ones when `text` (what `--export colmap [--colmap-text]` writes to `sparse/0`).
+    pub fn files(&self, text: bool) -> Result<Vec<FileBytes>> {
+        let mut files: Vec<FileBytes> = self.binary()?.into_iter().collect();
+        if text {
+            files.extend(self.text()?);
+        }
+        Ok(files)
+    }
+
     /// `cameras.txt`, `images.txt`, `points3D.txt` (numbers printed to round-trip exactly).
     pub fn text(&self) -> Result<[FileBytes; 3]> {
         let (per_image, slot) = self.observations()?;

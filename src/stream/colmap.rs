@@ -18,10 +18,9 @@ use std::ops::Range;
 
 use anyhow::Result;
 use nalgebra::{Matrix3, Matrix3x4};
-use rand::{rngs::StdRng, seq::index::sample, SeedableRng};
 
 use crate::export::cameras::CameraRecord;
-use crate::export::points::{conf_threshold, PointsOptions};
+use crate::export::points::{conf_threshold, subsample, PointsOptions};
 use crate::export::posed_scene::{image_name, INIT_MAX_POINTS, MIN_TRACK_LENGTH};
 use crate::export::scene_files::{FileBytes, SparseModel, SparsePoint};
 use crate::export::tracks::{multiview_tracks, ViewGeometry, TRACK_REL_TOL};
@@ -39,15 +38,6 @@ impl StreamedSparseModel {
     /// An empty model for a sequence of `frames` frames.
     pub fn new(frames: usize, seed: u64) -> Self {
         Self { seed, frames, points: Vec::new() }
-    }
-
-    /// The points kept so far.
-    pub fn len(&self) -> usize {
-        self.points.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.points.is_empty()
     }
 
     /// Adds chunk `index`'s points: `pred` holds the chunk's frames `range` (sequence indices), `owned` the positions
@@ -89,10 +79,7 @@ impl StreamedSparseModel {
             }
         }
         let budget = (INIT_MAX_POINTS * owned.len()).div_ceil(self.frames.max(1));
-        if xyz.len() > budget {
-            let mut rng = StdRng::seed_from_u64(self.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            let mut keep = sample(&mut rng, xyz.len(), budget).into_vec();
-            keep.sort_unstable();
+        if let Some(keep) = subsample(xyz.len(), budget, self.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)) {
             xyz = keep.iter().map(|&i| xyz[i]).collect();
             rgb = keep.iter().map(|&i| rgb[i]).collect();
             origin = keep.iter().map(|&i| origin[i]).collect();
@@ -111,11 +98,6 @@ impl StreamedSparseModel {
     /// `sparse/0`'s files (binary, plus text when `text`) over every frame's camera.
     pub fn files(self, cameras: &[CameraRecord], text: bool) -> Result<Vec<FileBytes>> {
         anyhow::ensure!(cameras.len() == self.frames, "{} cameras for a model of {} frames", cameras.len(), self.frames);
-        let model = SparseModel { cameras, image_names: cameras.iter().map(image_name).collect(), points: self.points };
-        let mut files: Vec<FileBytes> = model.binary()?.into_iter().collect();
-        if text {
-            files.extend(model.text()?);
-        }
-        Ok(files)
+        SparseModel { cameras, image_names: cameras.iter().map(image_name).collect(), points: self.points }.files(text)
     }
 }

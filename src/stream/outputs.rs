@@ -154,14 +154,15 @@ fn add_gaussians(writer: &mut GaussianPlyWriter, pred: &Prediction, frames: &[us
 pub fn write_outputs(result: &StreamResult, names: &[String], store: &ChunkStore, out: &Path, what: &StreamOutputs) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut written = Vec::new();
+    let camera_records = camera_file(result, names);
     if what.cameras {
-        let bytes = serde_json::to_vec_pretty(&camera_file(result, names))?;
+        let bytes = serde_json::to_vec_pretty(&camera_records)?;
         let p = out.join("cameras.json");
         write_atomically(&p, |tmp| Ok(std::fs::write(tmp, &bytes)?))?;
         written.push(p);
     }
     let (transforms_dir, colmap_dir) = (out.join("transforms"), out.join("colmap"));
-    let cameras = camera_file(result, names).cameras;
+    let cameras = camera_records.cameras;
     if what.points || what.gaussians || what.spz || what.splat || what.depth || what.transforms || what.colmap || what.glb {
         let transforms = result.transforms();
         let mut cloud = None;

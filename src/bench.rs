@@ -298,6 +298,15 @@ pub fn run_ops(preset_name: &str, views: usize, resolution: usize, repeats: usiz
     let h = Tensor::randn(0f32, 1.0, (views, tokens, hidden), &dev)?;
     let q = Tensor::randn(0f32, 1.0, (views, heads, tokens, d / heads), &dev)?;
     let q_joint = q.reshape((1, heads, views * tokens, d / heads))?.contiguous()?;
+    // our int8 product (`model::int8`), as `--dtype int8` runs it
+    let int8 = |layer: &crate::model::ops::Linear, x: &Tensor| -> candle_core::Result<Tensor> {
+        use crate::model::blas::{precision, set_precision, Precision};
+        let before = precision();
+        set_precision(Precision::Int8).map_err(candle_core::Error::wrap)?;
+        let y = layer.forward(x);
+        set_precision(before).map_err(candle_core::Error::wrap)?;
+        y
+    };
     // one warm-up run each (first-touch page faults, thread pool start), then the best of `repeats`
     let time = |f: &dyn Fn() -> candle_core::Result<Tensor>| -> Result<Duration> {
         f()?;
@@ -312,6 +321,10 @@ pub fn run_ops(preset_name: &str, views: usize, resolution: usize, repeats: usiz
         ("fc2", time(&|| fc2.forward(&h))?),
         ("qkv q8_0 (candle)", time(&|| qkv_q8.forward(&x))?),
         ("fc1 q8_0 (candle)", time(&|| fc1_q8.forward(&x))?),
+        ("qkv int8 (ours)", time(&|| int8(&qkv, &x))?),
+        ("fc1 int8 (ours)", time(&|| int8(&fc1, &x))?),
+        ("proj int8 (ours)", time(&|| int8(&proj, &x))?),
+        ("fc2 int8 (ours)", time(&|| int8(&fc2, &h))?),
         ("gelu", time(&|| gelu_erf(&h))?),
         ("layernorm", time(&|| norm.forward(&x))?),
         ("attention per view", time(&|| scaled_dot_product_attention(&q, &q, &q))?),

@@ -61,8 +61,8 @@ pub fn set_precision(dtype: &str, device: ComputeDevice) -> Result<()> {
         eprintln!("matrix products in bf16 (f32 accumulation); everything else in f32");
     }
     if p == Precision::Int8 {
-        let simd = if cfg!(target_arch = "x86_64") && std::is_x86_feature_detected!("avx2") { "AVX2" } else { "scalar (no AVX2: slower than f32)" };
-        eprintln!("linears as int8 products (q8_0: blocks of 32 with one scale, activations quantised on the fly; {simd} dot products); everything else in f32");
+        let kernel = crate::model::int8::Kernel::best();
+        eprintln!("linears as int8 products (weights per output channel, activations per token, {} integer sums); everything else in f32", kernel.name());
     }
     blas::set_precision(p)
 }

@@ -16,9 +16,8 @@ pub enum Precision {
     #[default]
     F32 = 0,
     Bf16 = 1,
-    /// the linears as int8 products: candle's q8_0 (weights quantised once in blocks of 32 along the input, one
-    /// scale per block; activations quantised the same way on the fly; integer dot products, AVX2 where the CPU
-    /// has it); everything else f32
+    /// the linears as int8 products (`model::int8`): weights int8 per output channel, activations int8 per token
+    /// quantised on the fly, int32 sums (AVX512-VNNI, else AVX2, else scalar); everything else f32
     Int8 = 2,
 }
 

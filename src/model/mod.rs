@@ -14,6 +14,7 @@ pub mod dinov2;
 pub mod dpt;
 pub mod gelu;
 pub mod gs_adapter;
+pub mod int8;
 pub mod lifting;
 pub mod net;
 pub mod ops;

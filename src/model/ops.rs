@@ -8,6 +8,7 @@ use std::sync::{Arc, OnceLock};
 
 use super::blas::{self, gemm_into, one, zero, Precision, Threads};
 use super::dispatch::{cpu_kernels, enter_cpu_kernel};
+use super::int8;
 use super::winograd::{self, Conv3x3, Tiling};
 
 /// LayerNorm over the last dimension with an explicit epsilon (DA3 mixes 1e-6 and 1e-5).
@@ -84,8 +85,8 @@ pub struct Linear {
     bias: Tensor,
     /// the weight in bf16, made on first use under `--dtype bf16`
     weight_bf16: Arc<OnceLock<Vec<half::bf16>>>,
-    /// the weight in q8_0, made on first use under `--dtype int8`
-    weight_q8: Arc<OnceLock<std::result::Result<candle_core::quantized::QMatMul, String>>>,
+    /// the weight (and bias) as int8 per output channel, made on first use under `--dtype int8`
+    weight_i8: Arc<OnceLock<Option<int8::PackedWeight>>>,
     /// whether `--dtype int8` may quantise it ([`linear_f32`] keeps it f32)
     int8: bool,
 }
@@ -96,14 +97,14 @@ impl Module for Linear {
         let (lead, inner) = dims.split_at(dims.len() - 1);
         let rows: usize = lead.iter().product();
         let x2 = x.reshape((rows, inner[0]))?;
-        let y = if self.int8 && int8_product(&[&x2, &self.weight]) && inner[0] % Q8_BLOCK == 0 {
-            use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
-            let q = self.weight_q8.get_or_init(|| {
-                QTensor::quantize(&self.weight, GgmlDType::Q8_0).and_then(QMatMul::from_qtensor).map_err(|e| e.to_string())
+        let y = if self.int8 && int8_product(&[&x2, &self.weight]) {
+            let weight = self.weight_i8.get_or_init(|| {
+                let (n, k) = self.weight.dims2().unwrap_or_default();
+                let (w, b) = (host_vec::<f32>(&self.weight).unwrap_or_default(), host_vec::<f32>(&self.bias).unwrap_or_default());
+                (w.len() == n * k && b.len() == n).then(|| int8::PackedWeight::new(&w, (n, k), Some(&b)))
             });
-            let q = q.as_ref().map_err(|e| candle_core::Error::Msg(format!("linear: cannot quantise the weight to q8_0: {e}")))?;
-            enter_cpu_kernel("int8-linear")?;
-            q.forward(&x2.contiguous()?)?.broadcast_add(&self.bias)?
+            let weight = weight.as_ref().ok_or_else(|| candle_core::Error::Msg("linear: cannot read the weight and bias for int8".into()))?;
+            x2.contiguous()?.apply_op1_no_bwd(&Int8Linear(weight))?
         } else if bf16_product(&[&x2, &self.weight]) {
             let weight = self.weight_bf16.get_or_init(|| blas::to_bf16(&host_vec::<f32>(&self.weight).unwrap_or_default()));
             let (n, k) = self.weight.dims2()?;
@@ -124,7 +125,7 @@ impl Module for Linear {
 
 pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
     let (weight, bias) = (vb.get((out_dim, in_dim), "weight")?, vb.get(out_dim, "bias")?);
-    Ok(Linear { weight, bias, weight_bf16: Default::default(), weight_q8: Default::default(), int8: true })
+    Ok(Linear { weight, bias, weight_bf16: Default::default(), weight_i8: Default::default(), int8: true })
 }
 
 /// A [`linear`] that `--dtype int8` leaves in f32: the camera decoder's, whose products have one row per view (int8
@@ -133,9 +134,6 @@ pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
 pub fn linear_f32(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
     Ok(Linear { int8: false, ..linear(vb, in_dim, out_dim)? })
 }
-
-/// q8_0's block: a linear whose input width is not a multiple of it stays f32 under `--dtype int8`.
-const Q8_BLOCK: usize = 32;
 
 /// Whether a linear of these f32 CPU tensors runs as an int8 product: only under `--dtype int8` and never for
 /// tracked tensors.
@@ -178,6 +176,27 @@ impl CustomOp3 for F32Linear {
             gemm_into((m, n, k), y.as_mut_ptr(), n, (true, 1.0), x.as_ptr(), (1, k), w.as_ptr(), (k, 1), Threads::All);
         }
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+}
+
+/// `x[m, k] · weightᵀ + bias` as an int8 product (`model::int8`), through the fastest kernel the CPU runs.
+struct Int8Linear<'a>(&'a int8::PackedWeight);
+
+impl candle_core::CustomOp1 for Int8Linear<'_> {
+    fn name(&self) -> &'static str {
+        "int8-linear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        enter_cpu_kernel("int8-linear")?;
+        let kernel = int8::Kernel::best();
+        enter_cpu_kernel(kernel.counter())?;
+        let x = contiguous_slice::<f32>(s, l, "int8 linear")?;
+        let (m, k) = l.shape().dims2()?;
+        if k != self.0.in_features() {
+            bail!("int8 linear: input has {k} features, the weight {}", self.0.in_features());
+        }
+        Ok((CpuStorage::F32(int8::linear(x, (m, k), self.0, kernel)), Shape::from((m, self.0.out_features()))))
     }
 }
 

@@ -61,7 +61,7 @@ pub fn set_precision(dtype: &str, device: ComputeDevice) -> Result<()> {
         eprintln!("matrix products in bf16 (f32 accumulation); everything else in f32");
     }
     if p == Precision::Int8 {
-        let kernel = crate::model::int8::Kernel::best();
+        let kernel = crate::model::int8::Kernel::chosen().map_err(anyhow::Error::msg)?;
         eprintln!("linears as int8 products (weights per output channel, activations per token, {} integer sums); everything else in f32", kernel.name());
     }
     blas::set_precision(p)

@@ -1,6 +1,8 @@
-//! `--dtype int8`: the linears as candle's q8_0 integer products. Accuracy against the f32 run on the parity
+//! `--dtype int8`: the linears as int8 products (`model::int8`: weights per output channel, activations per token).
+//! Accuracy against the f32 run on the parity
 //! fixture's tiny model and on a DA3-LARGE-sized random model (depth relative error median and p99, the largest
-//! ray-direction angle, camera rotation and translation), and proof that the int8 kernel ran. One test, because the
+//! ray-direction angle, camera rotation and translation), and proof that the int8 path ran, on the fastest kernel
+//! this CPU has. One test, because the
 //! precision is process-wide.
 
 mod common;
@@ -10,11 +12,15 @@ use nodrift3r::bench::PrecisionGap;
 use nodrift3r::config::preset;
 use nodrift3r::model::blas::{set_precision, Precision};
 use nodrift3r::model::dispatch::{counts_of, PathKind};
+use nodrift3r::model::int8::Kernel;
 use nodrift3r::model::net::{Da3Model, NetOptions};
 use nodrift3r::weights::RandomWeights;
 
-fn int8_calls() -> u64 {
-    counts_of(PathKind::CpuKernel).get("int8-linear").copied().unwrap_or(0)
+/// int8 products so far: all of them, and those of the fastest kernel of this CPU.
+fn int8_calls() -> (u64, u64) {
+    let counts = counts_of(PathKind::CpuKernel);
+    let of = |name: &str| counts.get(name).copied().unwrap_or(0);
+    (of("int8-linear"), of(Kernel::chosen().unwrap().counter()))
 }
 
 /// The int8 run against the f32 run on `images`, and how many int8 products it made.
@@ -25,7 +31,9 @@ fn gap(model: &Da3Model, images: &Tensor) -> (PrecisionGap, u64) {
     set_precision(Precision::Int8).unwrap();
     let low = model.forward(images, None, &NetOptions::default(), None);
     set_precision(Precision::F32).unwrap();
-    (PrecisionGap::between(&low.unwrap(), &full).unwrap(), int8_calls() - before)
+    let after = int8_calls();
+    assert_eq!(after.0 - before.0, after.1 - before.1, "an int8 product ran on another kernel than {}", Kernel::chosen().unwrap().name());
+    (PrecisionGap::between(&low.unwrap(), &full).unwrap(), after.0 - before.0)
 }
 
 #[test]
@@ -36,7 +44,7 @@ fn int8_linears_stay_close_to_f32_and_are_taken() {
     let trace = common::Trace::load("da3/anyview/trace.safetensors").unwrap();
     let images = trace.get("input.images").unwrap().squeeze(0).unwrap();
     let (g, calls) = gap(&model, &images);
-    eprintln!("tiny any-view fixture: {g} ({calls} int8 products)");
+    eprintln!("tiny any-view fixture: {g} ({calls} int8 products, {} kernel)", Kernel::chosen().unwrap().name());
     assert!(calls > 0, "the int8 path was not taken");
     // measured: depth median 3.8e-3, p99 1.8e-2, ray 0.034 deg, rotation 1.73 deg, translation 2.0e-2
     assert!(g.depth_median < 1e-2 && g.depth_p99 < 5e-2, "{g}");

@@ -189,7 +189,7 @@ impl candle_core::CustomOp1 for Int8Linear<'_> {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         enter_cpu_kernel("int8-linear")?;
-        let kernel = int8::Kernel::best();
+        let kernel = int8::Kernel::chosen().map_err(candle_core::Error::Msg)?;
         enter_cpu_kernel(kernel.counter())?;
         let x = contiguous_slice::<f32>(s, l, "int8 linear")?;
         let (m, k) = l.shape().dims2()?;

@@ -27,6 +27,9 @@ pub(crate) const PANEL_BLOCKS: usize = 4;
 /// Activation rows per work item (a multiple of every kernel's row tile).
 const ROWS_PER_ITEM: usize = 96;
 
+/// Names the kernel to use instead of the fastest (see [`Kernel::chosen`]).
+pub const KERNEL_ENV: &str = "NODRIFT3R_INT8_KERNEL";
+
 /// The integer dot-product kernel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernel {
@@ -42,6 +45,23 @@ impl Kernel {
     /// The fastest kernel this CPU runs.
     pub fn best() -> Self {
         Self::available().into_iter().next().unwrap_or(Self::Scalar)
+    }
+
+    /// The kernel `--dtype int8` runs: [`Kernel::best`], or the one named by `NODRIFT3R_INT8_KERNEL`
+    /// (`avx512vnni` | `avx2` | `scalar`; to measure a slower kernel on a CPU that has a faster one).
+    pub fn chosen() -> Result<Self, String> {
+        let Some(name) = std::env::var_os(KERNEL_ENV) else { return Ok(Self::best()) };
+        let kernel = match name.to_str() {
+            Some("avx512vnni") => Self::Avx512Vnni,
+            Some("avx2") => Self::Avx2,
+            Some("scalar") => Self::Scalar,
+            _ => return Err(format!("{KERNEL_ENV}={name:?}: not a kernel (avx512vnni | avx2 | scalar)")),
+        };
+        if Self::available().contains(&kernel) {
+            Ok(kernel)
+        } else {
+            Err(format!("{KERNEL_ENV}: this CPU cannot run the {} kernel (it has {:?})", kernel.name(), Self::available()))
+        }
     }
 
     /// Every kernel this CPU runs, fastest first (always ends with [`Kernel::Scalar`]).
@@ -102,7 +122,7 @@ impl PackedWeight {
         let mut quantised = vec![0i8; n * k];
         quantised.par_chunks_mut(k.max(1)).zip(weight.par_chunks(k.max(1))).zip(scales.par_iter_mut().zip(offsets.par_iter_mut())).for_each(
             |((q, w), (scale, offset))| {
-                *scale = quantise_symmetric(w, q);
+                *scale = quantise(w, q, |v| v as i8);
                 *offset = 128 * q.iter().map(|&v| v as i32).sum::<i32>();
             },
         );
@@ -146,7 +166,8 @@ impl PackedWeight {
         self.k.div_ceil(4)
     }
 
-    /// The int8 value of weight (channel, input), from the packed layout.
+    /// The int8 value of weight (channel, input), from the packed layout (the tests' reference).
+    #[cfg(test)]
     fn weight_at(&self, channel: usize, input: usize) -> i8 {
         let (block, lane) = (channel / BLOCK, channel % BLOCK);
         let (panel, in_panel) = (block / PANEL_BLOCKS, block % PANEL_BLOCKS);
@@ -171,31 +192,61 @@ impl QuantisedRows {
         let mut data = vec![128u8; m * stride];
         let mut scales = vec![0f32; m];
         if k > 0 {
-            data.par_chunks_mut(stride).zip(x.par_chunks(k)).zip(scales.par_iter_mut()).for_each_init(
-                || vec![0i8; k],
-                |signed, ((row, x), scale)| {
-                    *scale = quantise_symmetric(x, signed);
-                    for (u, &s) in row.iter_mut().zip(signed.iter()) {
-                        *u = (s as i16 + 128) as u8;
-                    }
-                },
-            );
+            data.par_chunks_mut(stride).zip(x.par_chunks(k)).zip(scales.par_iter_mut()).for_each(|((row, x), scale)| {
+                *scale = quantise_row(x, &mut row[..k]);
+            });
         }
         Self { stride, data, scales }
     }
 }
 
-/// `q = round(x / s)` with `s = max|x| / 127`; returns s. An all-zero row has s = 0; a row with a non-finite value
-/// quantises to 0 with s = NaN, so its outputs are NaN as in f32.
-fn quantise_symmetric(x: &[f32], q: &mut [i8]) -> f32 {
-    let max = x.iter().fold(0f32, |m, &v| if v.is_finite() { m.max(v.abs()) } else { f32::INFINITY });
-    if !(max > 0.0 && max.is_finite()) {
-        q.fill(0);
-        return if max == 0.0 { 0.0 } else { f32::NAN };
+/// One row of activations to u8 (`round(x / s) + 128`), vectorised for the widest unit of the CPU (the build's
+/// baseline, SSE2, has no rounding instruction: `f32::round` was a library call per value, as slow as the product).
+fn quantise_row(x: &[f32], out: &mut [u8]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx512bw")]
+        unsafe fn avx512(x: &[f32], out: &mut [u8]) -> f32 {
+            quantise(x, out, to_u8)
+        }
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2(x: &[f32], out: &mut [u8]) -> f32 {
+            quantise(x, out, to_u8)
+        }
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
+            // SAFETY: the CPU has the features
+            return unsafe { avx512(x, out) };
+        }
+        if is_x86_feature_detected!("avx2") {
+            // SAFETY: as above
+            return unsafe { avx2(x, out) };
+        }
+    }
+    quantise(x, out, to_u8)
+}
+
+/// The u8 storage of a quantised activation.
+#[inline(always)]
+fn to_u8(q: i32) -> u8 {
+    (q + 128) as u8
+}
+
+/// `q = round(x / s)` in [-127, 127] with `s = max|x| / 127`, stored through `store`; returns s. An all-zero row
+/// has s = 0; a row with a NaN or infinite value quantises to 0 with s = NaN, so its outputs are NaN as in f32.
+#[inline(always)]
+fn quantise<T>(x: &[f32], out: &mut [T], store: impl Fn(i32) -> T) -> f32 {
+    // branch-free passes, so they vectorise: the largest magnitude, and whether any value is NaN
+    let max = x.iter().fold(0f32, |m, &v| m.max(v.abs()));
+    let nan = x.iter().fold(false, |f, &v| f | v.is_nan());
+    if nan || !(max > 0.0 && max.is_finite()) {
+        out.iter_mut().for_each(|o| *o = store(0));
+        return if max == 0.0 && !nan { 0.0 } else { f32::NAN };
     }
     let inv = 127.0 / max;
-    for (q, &v) in q.iter_mut().zip(x) {
-        *q = (v * inv).round().clamp(-127.0, 127.0) as i8;
+    // adding and taking off 1.5 * 2^23 rounds to the nearest integer (ties to even) with plain adds
+    const ROUND: f32 = 12_582_912.0;
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o = store((((v * inv + ROUND) - ROUND) as i32).clamp(-127, 127));
     }
     max / 127.0
 }
@@ -206,7 +257,8 @@ pub fn linear(x: &[f32], (m, k): (usize, usize), w: &PackedWeight, kernel: Kerne
     assert!(Kernel::available().contains(&kernel), "int8 linear: this CPU cannot run the {} kernel", kernel.name());
     let a = QuantisedRows::new(x, (m, k));
     let n = w.n;
-    let mut y = vec![0f32; m * n];
+    // every value is written by exactly one tile: no zeroing pass over the output
+    let mut y = Vec::with_capacity(m * n);
     if m == 0 || n == 0 {
         return y;
     }
@@ -221,6 +273,8 @@ pub fn linear(x: &[f32], (m, k): (usize, usize), w: &PackedWeight, kernel: Kerne
         // SAFETY: each item writes only its own rows x its panel's channels of y, which is [m, n]
         unsafe { tile.run(kernel) }
     });
+    // SAFETY: the tiles cover every row and channel, and each wrote its values
+    unsafe { y.set_len(m * n) };
     y
 }
 
@@ -378,14 +432,24 @@ mod tests {
     }
 
     #[test]
-    fn zero_and_non_finite_rows_quantise_to_zero() {
-        let mut q = vec![1i8; 3];
-        assert_eq!(quantise_symmetric(&[0.0, 0.0, 0.0], &mut q), 0.0);
-        assert_eq!(q, [0, 0, 0]);
-        assert!(quantise_symmetric(&[1.0, f32::NAN, 0.0], &mut q).is_nan());
-        assert_eq!(q, [0, 0, 0]);
-        assert!(quantise_symmetric(&[1.0, f32::NEG_INFINITY, 0.0], &mut q).is_nan());
-        assert_eq!(quantise_symmetric(&[-2.0, 1.0, 0.5], &mut q), 2.0 / 127.0);
-        assert_eq!(q, [-127, 64, 32]);
+    fn rows_quantise_to_nearest_and_zero_or_non_finite_rows_to_zero() {
+        let mut q = vec![1u8; 3];
+        assert_eq!(quantise_row(&[0.0, 0.0, 0.0], &mut q), 0.0);
+        assert_eq!(q, [128, 128, 128]);
+        assert!(quantise_row(&[1.0, f32::NAN, 0.0], &mut q).is_nan());
+        assert_eq!(q, [128, 128, 128]);
+        assert!(quantise_row(&[1.0, f32::NEG_INFINITY, 0.0], &mut q).is_nan());
+        assert_eq!(q, [128, 128, 128]);
+        // 127 / 2 = 63.5 and 127 / 4 = 31.75
+        assert_eq!(quantise_row(&[-2.0, 1.0, 0.5], &mut q), 2.0 / 127.0);
+        assert_eq!(q, [1, 128 + 64, 128 + 32]);
+        // ties to even: 62.5 -> 62
+        assert_eq!(quantise_row(&[-2.0, -1.0, 125.0 / 127.0], &mut q), 2.0 / 127.0);
+        assert_eq!(q, [1, 128 - 64, 128 + 62]);
+        // the vectorised path over a long row agrees with the portable one
+        let long: Vec<f32> = (0..1000).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013).collect();
+        let (mut fast, mut portable) = (vec![0u8; 1000], vec![0u8; 1000]);
+        assert_eq!(quantise_row(&long, &mut fast), quantise(&long, &mut portable, to_u8));
+        assert_eq!(fast, portable);
     }
 }

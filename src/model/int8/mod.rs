@@ -2,8 +2,8 @@
 //!
 //! - weights int8 per output channel (symmetric, scale `max|w[n, :]| / 127`), packed once;
 //! - activations int8 per token (row), quantised on the fly the same way, stored `+ 128` as u8;
-//! - int32 accumulation: AVX512-VNNI `vpdpbusd` (u8 · i8, 64 products per instruction) where the CPU has it, AVX2
-//!   `vpmaddubsw` elsewhere on x86-64, portable scalar otherwise;
+//! - int32 accumulation: AVX512-VNNI `vpdpbusd` (u8 · i8, 64 products per instruction) where the CPU has it, else
+//!   AVX-VNNI (the same on 256-bit registers), else AVX2 `vpmaddubsw`, portable scalar off x86-64;
 //! - f32 epilogue: `acc · (sx[m] · sw[n]) + b[n]`, one fused multiply-add.
 //!
 //! Every kernel computes the same integer sums, and the same epilogue, so their outputs are bit-identical (tested).
@@ -35,6 +35,8 @@ pub const KERNEL_ENV: &str = "NODRIFT3R_INT8_KERNEL";
 pub enum Kernel {
     /// AVX512-F/BW + AVX512-VNNI: `vpdpbusd` on 512-bit registers
     Avx512Vnni,
+    /// AVX-VNNI: `vpdpbusd` on 256-bit registers (CPUs with VNNI but not AVX-512)
+    AvxVnni,
     /// AVX2 + FMA: `vpmaddubsw` + `vpmaddwd` on 256-bit registers
     Avx2,
     /// portable Rust (slower than the f32 products: for CPUs without AVX2)
@@ -48,14 +50,15 @@ impl Kernel {
     }
 
     /// The kernel `--dtype int8` runs: [`Kernel::best`], or the one named by `NODRIFT3R_INT8_KERNEL`
-    /// (`avx512vnni` | `avx2` | `scalar`; to measure a slower kernel on a CPU that has a faster one).
+    /// (`avx512vnni` | `avxvnni` | `avx2` | `scalar`; to measure a slower kernel on a CPU that has a faster one).
     pub fn chosen() -> Result<Self, String> {
         let Some(name) = std::env::var_os(KERNEL_ENV) else { return Ok(Self::best()) };
         let kernel = match name.to_str() {
             Some("avx512vnni") => Self::Avx512Vnni,
+            Some("avxvnni") => Self::AvxVnni,
             Some("avx2") => Self::Avx2,
             Some("scalar") => Self::Scalar,
-            _ => return Err(format!("{KERNEL_ENV}={name:?}: not a kernel (avx512vnni | avx2 | scalar)")),
+            _ => return Err(format!("{KERNEL_ENV}={name:?}: not a kernel (avx512vnni | avxvnni | avx2 | scalar)")),
         };
         if Self::available().contains(&kernel) {
             Ok(kernel)
@@ -72,6 +75,9 @@ impl Kernel {
             if vnni::supported() {
                 out.push(Self::Avx512Vnni);
             }
+            if avx2::vnni_supported() {
+                out.push(Self::AvxVnni);
+            }
             if avx2::supported() {
                 out.push(Self::Avx2);
             }
@@ -83,6 +89,7 @@ impl Kernel {
     pub fn name(self) -> &'static str {
         match self {
             Self::Avx512Vnni => "AVX512-VNNI",
+            Self::AvxVnni => "AVX-VNNI",
             Self::Avx2 => "AVX2",
             Self::Scalar => "scalar (no AVX2: slower than f32)",
         }
@@ -92,6 +99,7 @@ impl Kernel {
     pub fn counter(self) -> &'static str {
         match self {
             Self::Avx512Vnni => "int8-avx512vnni",
+            Self::AvxVnni => "int8-avxvnni",
             Self::Avx2 => "int8-avx2",
             Self::Scalar => "int8-scalar",
         }
@@ -130,23 +138,37 @@ impl PackedWeight {
             assert_eq!(b.len(), n, "int8 weight: bias of {} for {n} channels", b.len());
             bias_padded[..n].copy_from_slice(b);
         }
+        // one panel per task, written in the kernels' reading order: [k/4][block][16][4]
         let mut data = vec![0i8; blocks * BLOCK * k4 * 4];
-        for block in 0..blocks {
-            let (panel, in_panel) = (block / PANEL_BLOCKS, block % PANEL_BLOCKS);
-            let panel_blocks = PANEL_BLOCKS.min(blocks - panel * PANEL_BLOCKS);
-            let panel_base = panel * PANEL_BLOCKS * BLOCK * k4 * 4;
-            for lane in 0..BLOCK {
-                let channel = block * BLOCK + lane;
-                if channel >= n {
-                    break;
+        data.par_chunks_mut((PANEL_BLOCKS * BLOCK * k4 * 4).max(1)).enumerate().for_each(|(panel, out)| {
+            let c0 = panel * PANEL_BLOCKS * BLOCK;
+            let channels = out.len() / (k4 * 4);
+            for (g, group) in out.chunks_exact_mut(channels * 4).enumerate() {
+                for (c, w4) in (c0..).zip(group.chunks_exact_mut(4)) {
+                    if c < n {
+                        for (j, w) in w4.iter_mut().enumerate().filter(|(j, _)| g * 4 + j < k) {
+                            *w = quantised[c * k + g * 4 + j];
+                        }
+                    }
                 }
-                for (i, &v) in quantised[channel * k..(channel + 1) * k].iter().enumerate() {
-                    let (g, j) = (i / 4, i % 4);
-                    data[panel_base + ((g * panel_blocks + in_panel) * BLOCK + lane) * 4 + j] = v;
+            }
+        });
+        Self { n, k, data, scales, offsets, bias: bias_padded }
+    }
+
+    /// A 3x3 convolution's [co, c, 3, 3] weight (and [co] bias), its inputs reordered to [3, 3, c]: the order of
+    /// [`conv3x3`]'s channels-last patches.
+    pub fn conv3x3(weight: &[f32], (co, c): (usize, usize), bias: Option<&[f32]>) -> Self {
+        assert_eq!(weight.len(), co * c * 9, "int8 conv weight: {} values for {co}x{c}x3x3", weight.len());
+        let mut taps_last = vec![0f32; weight.len()];
+        for (dst, src) in taps_last.chunks_exact_mut(9 * c).zip(weight.chunks_exact(9 * c)) {
+            for (ch, kernel) in src.chunks_exact(9).enumerate() {
+                for (tap, &v) in kernel.iter().enumerate() {
+                    dst[tap * c + ch] = v;
                 }
             }
         }
-        Self { n, k, data, scales, offsets, bias: bias_padded }
+        Self::new(&taps_last, (co, 9 * c), bias)
     }
 
     pub fn out_features(&self) -> usize {
@@ -254,8 +276,69 @@ fn quantise<T>(x: &[f32], out: &mut [T], store: impl Fn(i32) -> T) -> f32 {
 /// `y[m, n] = x[m, k] · wᵀ + b` through `kernel` (which the CPU must run: see [`Kernel::available`]).
 pub fn linear(x: &[f32], (m, k): (usize, usize), w: &PackedWeight, kernel: Kernel) -> Vec<f32> {
     assert_eq!(k, w.k, "int8 linear: input has {k} features, the weight {}", w.k);
-    assert!(Kernel::available().contains(&kernel), "int8 linear: this CPU cannot run the {} kernel", kernel.name());
-    let a = QuantisedRows::new(x, (m, k));
+    product(&QuantisedRows::new(x, (m, k)), m, w, kernel)
+}
+
+/// A 3x3 convolution, stride 1, zero padding 1: `x` [n, c, h, w] to [n, co, h, w] (ReLU'd if `relu`), with `w` made
+/// by [`PackedWeight::conv3x3`]. Each output pixel's 3x3xc patch is one row of activations, quantised on its own
+/// (per token, as the linears'), and the product runs through the linears' kernels.
+pub fn conv3x3(x: &[f32], (n, c, h, w): (usize, usize, usize, usize), weight: &PackedWeight, relu: bool, kernel: Kernel) -> Vec<f32> {
+    assert_eq!(x.len(), n * c * h * w, "int8 conv: {} values for {n}x{c}x{h}x{w}", x.len());
+    assert_eq!(weight.k, 9 * c, "int8 conv: the weight takes {} inputs per pixel, a 3x3 patch of {c} channels has {}", weight.k, 9 * c);
+    let (co, hw) = (weight.n, h * w);
+    let mut y = vec![0f32; n * co * hw];
+    // images per product: enough rows to keep both the kernel and the patch buffer busy, at most ~32 MB of patches
+    let group = (CONV_PATCH_BYTES / (hw * 9 * c).max(1)).clamp(1, n.max(1));
+    for (imgs, ys) in x.chunks(group * c * hw).zip(y.chunks_mut(group * co * hw)) {
+        let images = imgs.len() / (c * hw).max(1);
+        // channels last, so a patch is 9 runs of c contiguous values
+        let mut nhwc = vec![0f32; imgs.len()];
+        nhwc.par_chunks_mut(hw * c).zip(imgs.par_chunks(hw * c)).for_each(|(dst, src)| {
+            for (ch, plane) in src.chunks_exact(hw).enumerate() {
+                for (p, &v) in plane.iter().enumerate() {
+                    dst[p * c + ch] = v;
+                }
+            }
+        });
+        let stride = (9 * c).div_ceil(4) * 4;
+        let mut data = vec![128u8; images * hw * stride];
+        let mut scales = vec![0f32; images * hw];
+        data.par_chunks_mut(stride).zip(scales.par_iter_mut()).enumerate().for_each_init(
+            || vec![0f32; 9 * c],
+            |patch, (row, (out, scale))| {
+                let (img, p) = (row / hw, row % hw);
+                let (py, px) = ((p / w) as isize, (p % w) as isize);
+                for (tap, taps) in patch.chunks_exact_mut(c).enumerate() {
+                    let (iy, ix) = (py + (tap / 3) as isize - 1, px + (tap % 3) as isize - 1);
+                    if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                        taps.fill(0.0);
+                    } else {
+                        let src = (img * hw + iy as usize * w + ix as usize) * c;
+                        taps.copy_from_slice(&nhwc[src..src + c]);
+                    }
+                }
+                *scale = quantise_row(patch, &mut out[..9 * c]);
+            },
+        );
+        let pixels = product(&QuantisedRows { stride, data, scales }, images * hw, weight, kernel);
+        // back to channels first, with the ReLU
+        ys.par_chunks_mut(co * hw).zip(pixels.par_chunks(co * hw)).for_each(|(dst, src)| {
+            for (p, values) in src.chunks_exact(co).enumerate() {
+                for (o, &v) in values.iter().enumerate() {
+                    dst[o * hw + p] = if relu { v.max(0.0) } else { v };
+                }
+            }
+        });
+    }
+    y
+}
+
+/// Bytes of quantised patches per product of [`conv3x3`].
+const CONV_PATCH_BYTES: usize = 32 << 20;
+
+/// `y[m, n] = a · wᵀ + b` for quantised activations `a` of m rows.
+fn product(a: &QuantisedRows, m: usize, w: &PackedWeight, kernel: Kernel) -> Vec<f32> {
+    assert!(Kernel::available().contains(&kernel), "int8 product: this CPU cannot run the {} kernel", kernel.name());
     let n = w.n;
     // every value is written by exactly one tile: no zeroing pass over the output
     let mut y = Vec::with_capacity(m * n);
@@ -269,7 +352,7 @@ pub fn linear(x: &[f32], (m, k): (usize, usize), w: &PackedWeight, kernel: Kerne
     (0..panels * row_items).into_par_iter().for_each(|item| {
         let (panel, rows) = (item / row_items, item % row_items);
         let row0 = rows * ROWS_PER_ITEM;
-        let tile = Tile { a: &a, w, panel, rows: row0..(row0 + ROWS_PER_ITEM).min(m), out };
+        let tile = Tile { a, w, panel, rows: row0..(row0 + ROWS_PER_ITEM).min(m), out };
         // SAFETY: each item writes only its own rows x its panel's channels of y, which is [m, n]
         unsafe { tile.run(kernel) }
     });
@@ -295,7 +378,9 @@ impl Tile<'_> {
             #[cfg(target_arch = "x86_64")]
             Kernel::Avx512Vnni => vnni::tile(self),
             #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => avx2::tile(self),
+            Kernel::AvxVnni => avx2::tile(self, true),
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => avx2::tile(self, false),
             _ => self.scalar(),
         }
     }
@@ -411,6 +496,48 @@ mod tests {
                 assert!(y == expected, "{} kernel differs from the integer product at {m}x{n}x{k}", kernel.name());
             }
         }
+    }
+
+    #[test]
+    fn the_convolution_is_close_to_f32_on_every_kernel() {
+        let (n, c, h, w, co) = (2, 8, 5, 7, 20);
+        let (x, weight, bias) = (values(n * c * h * w, 7), values(co * c * 9, 8), values(co, 9));
+        let packed = PackedWeight::conv3x3(&weight, (co, c), Some(&bias));
+        let reference = |relu: bool| -> Vec<f32> {
+            let mut y = vec![0f32; n * co * h * w];
+            for (i, o, py, px) in grid(n, co, h, w) {
+                let mut v = bias[o];
+                for ch in 0..c {
+                    for tap in 0..9 {
+                        let (iy, ix) = (py as isize + tap as isize / 3 - 1, px as isize + tap as isize % 3 - 1);
+                        if iy >= 0 && ix >= 0 && iy < h as isize && ix < w as isize {
+                            v += x[((i * c + ch) * h + iy as usize) * w + ix as usize] * weight[(o * c + ch) * 9 + tap];
+                        }
+                    }
+                }
+                y[((i * co + o) * h + py) * w + px] = if relu { v.max(0.0) } else { v };
+            }
+            y
+        };
+        for relu in [false, true] {
+            let expected = reference(relu);
+            let first = conv3x3(&x, (n, c, h, w), &packed, relu, Kernel::Scalar);
+            let worst = first.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            // 72 products of values in [-1, 1]: an error of about sqrt(72) / 127 at most; a wrong tap order or
+            // border is of order 1
+            assert!(worst < 0.08 && worst > 0.0, "largest error {worst} (relu {relu})");
+            if relu {
+                assert!(first.iter().all(|&v| v >= 0.0) && first.iter().any(|&v| v > 0.0));
+            }
+            for kernel in Kernel::available() {
+                assert!(conv3x3(&x, (n, c, h, w), &packed, relu, kernel) == first, "{} kernel differs", kernel.name());
+            }
+        }
+    }
+
+    /// (image, channel, row, column) of every output value.
+    fn grid(n: usize, co: usize, h: usize, w: usize) -> impl Iterator<Item = (usize, usize, usize, usize)> {
+        (0..n).flat_map(move |i| (0..co).flat_map(move |o| (0..h).flat_map(move |y| (0..w).map(move |x| (i, o, y, x)))))
     }
 
     #[test]

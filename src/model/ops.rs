@@ -359,6 +359,7 @@ mod tests {
                 kernel: k,
                 stride,
                 padding: pad,
+                weight_i8: Default::default(),
             };
             let fast = conv.forward(&x).unwrap();
             let reference = conv.forward_candle(&x).unwrap();
@@ -433,6 +434,7 @@ mod tests {
             kernel: 3,
             stride: 2,
             padding: 1,
+            weight_i8: Default::default(),
         };
         check_gradient("strided conv", &Tensor::randn(0f64, 1.0, (1, 2, 4, 5), &dev).unwrap(), |x| conv.forward(x).unwrap());
         let k = Tensor::randn(0f64, 1.0, (1, 2, 7, 8), &dev).unwrap();

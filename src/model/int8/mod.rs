@@ -260,9 +260,40 @@ fn quantise<T>(x: &[f32], out: &mut [T], store: impl Fn(i32) -> T) -> f32 {
     // branch-free passes, so they vectorise: the largest magnitude, and whether any value is NaN
     let max = x.iter().fold(0f32, |m, &v| m.max(v.abs()));
     let nan = x.iter().fold(false, |f, &v| f | v.is_nan());
+    quantise_with_store(x, out, max, nan, store);
+    scale_of(max, nan)
+}
+
+/// The scale of values whose largest magnitude is `max` (see [`quantise`]).
+fn scale_of(max: f32, nan: bool) -> f32 {
+    if nan || !max.is_finite() {
+        f32::NAN
+    } else {
+        max / 127.0
+    }
+}
+
+/// [`quantise`] of activations (u8 storage) with a given largest magnitude, vectorised as [`quantise_row`].
+fn quantise_with(x: &[f32], out: &mut [u8], max: f32, nan: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx512bw")]
+        unsafe fn avx512(x: &[f32], out: &mut [u8], max: f32, nan: bool) {
+            quantise_with_store(x, out, max, nan, to_u8)
+        }
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
+            // SAFETY: the CPU has the features
+            return unsafe { avx512(x, out, max, nan) };
+        }
+    }
+    quantise_with_store(x, out, max, nan, to_u8)
+}
+
+#[inline(always)]
+fn quantise_with_store<T>(x: &[f32], out: &mut [T], max: f32, nan: bool, store: impl Fn(i32) -> T) {
     if nan || !(max > 0.0 && max.is_finite()) {
         out.iter_mut().for_each(|o| *o = store(0));
-        return if max == 0.0 && !nan { 0.0 } else { f32::NAN };
+        return;
     }
     let inv = 127.0 / max;
     // adding and taking off 1.5 * 2^23 rounds to the nearest integer (ties to even) with plain adds
@@ -270,7 +301,6 @@ fn quantise<T>(x: &[f32], out: &mut [T], store: impl Fn(i32) -> T) -> f32 {
     for (o, &v) in out.iter_mut().zip(x) {
         *o = store((((v * inv + ROUND) - ROUND) as i32).clamp(-127, 127));
     }
-    max / 127.0
 }
 
 /// `y[m, n] = x[m, k] · wᵀ + b` through `kernel` (which the CPU must run: see [`Kernel::available`]).
@@ -280,70 +310,88 @@ pub fn linear(x: &[f32], (m, k): (usize, usize), w: &PackedWeight, kernel: Kerne
 }
 
 /// A 3x3 convolution, stride 1, zero padding 1: `x` [n, c, h, w] to [n, co, h, w] (ReLU'd if `relu`), with `w` made
-/// by [`PackedWeight::conv3x3`]. Each output pixel's 3x3xc patch is one row of activations, quantised on its own
-/// (per token, as the linears'), and the product runs through the linears' kernels.
+/// by [`PackedWeight::conv3x3`]. Activations are quantised per image (one scale per image, the usual int8 scheme
+/// for convolutions), channels last, once; each output pixel's 3x3xc patch of those bytes is one row of the
+/// linears' product. (Quantising each patch on its own quantised every input value nine times, which cost as much
+/// as the product.)
 pub fn conv3x3(x: &[f32], (n, c, h, w): (usize, usize, usize, usize), weight: &PackedWeight, relu: bool, kernel: Kernel) -> Vec<f32> {
     assert_eq!(x.len(), n * c * h * w, "int8 conv: {} values for {n}x{c}x{h}x{w}", x.len());
     assert_eq!(weight.k, 9 * c, "int8 conv: the weight takes {} inputs per pixel, a 3x3 patch of {c} channels has {}", weight.k, 9 * c);
     let (co, hw) = (weight.n, h * w);
     let mut y = vec![0f32; n * co * hw];
-    // images per product: enough rows to keep both the kernel and the patch buffer busy, at most ~32 MB of patches
-    let group = (CONV_PATCH_BYTES / (hw * 9 * c).max(1)).clamp(1, n.max(1));
-    for (imgs, ys) in x.chunks(group * c * hw).zip(y.chunks_mut(group * co * hw)) {
-        let images = imgs.len() / (c * hw).max(1);
-        // channels last, so a patch is 9 runs of c contiguous values
-        let mut nhwc = vec![0f32; imgs.len()];
-        nhwc.par_chunks_mut(hw * c).zip(imgs.par_chunks(hw * c)).for_each(|(dst, src)| {
-            for (ch, plane) in src.chunks_exact(hw).enumerate() {
-                for (p, &v) in plane.iter().enumerate() {
-                    dst[p * c + ch] = v;
-                }
-            }
-        });
-        let stride = (9 * c).div_ceil(4) * 4;
-        let mut data = vec![128u8; images * hw * stride];
-        let mut scales = vec![0f32; images * hw];
-        data.par_chunks_mut(stride).zip(scales.par_iter_mut()).enumerate().for_each_init(
-            || vec![0f32; 9 * c],
-            |patch, (row, (out, scale))| {
-                let (img, p) = (row / hw, row % hw);
+    let stride = (9 * c).div_ceil(4) * 4;
+    let tile_pixels = (CONV_TILE_BYTES / stride).clamp(1, hw.max(1));
+    let (mut image, mut patches, mut pixels) = (vec![0u8; hw * c], Vec::new(), Vec::new());
+    for (img, ys) in x.chunks_exact(c * hw).zip(y.chunks_mut(co * hw)) {
+        let scale = quantise_image_channels_last(img, (c, hw), &mut image);
+        for p0 in (0..hw).step_by(tile_pixels) {
+            let count = tile_pixels.min(hw - p0);
+            patches.resize(count * stride, 128u8);
+            patches.par_chunks_mut(stride).enumerate().for_each(|(i, row)| {
+                let p = p0 + i;
                 let (py, px) = ((p / w) as isize, (p % w) as isize);
-                for (tap, taps) in patch.chunks_exact_mut(c).enumerate() {
+                for (tap, taps) in row[..9 * c].chunks_exact_mut(c).enumerate() {
                     let (iy, ix) = (py + (tap / 3) as isize - 1, px + (tap % 3) as isize - 1);
                     if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
-                        taps.fill(0.0);
+                        taps.fill(128);
                     } else {
-                        let src = (img * hw + iy as usize * w + ix as usize) * c;
-                        taps.copy_from_slice(&nhwc[src..src + c]);
+                        let src = (iy as usize * w + ix as usize) * c;
+                        taps.copy_from_slice(&image[src..src + c]);
                     }
                 }
-                *scale = quantise_row(patch, &mut out[..9 * c]);
-            },
-        );
-        let pixels = product(&QuantisedRows { stride, data, scales }, images * hw, weight, kernel);
-        // back to channels first, with the ReLU
-        ys.par_chunks_mut(co * hw).zip(pixels.par_chunks(co * hw)).for_each(|(dst, src)| {
-            for (p, values) in src.chunks_exact(co).enumerate() {
+            });
+            let rows = QuantisedRows { stride, data: std::mem::take(&mut patches), scales: vec![scale; count] };
+            product_into(&rows, count, weight, kernel, &mut pixels);
+            patches = rows.data;
+            // back to channels first, with the ReLU
+            let ys = SendPtr(ys.as_mut_ptr());
+            pixels.par_chunks(co).enumerate().for_each(|(i, values)| {
+                let ys = ys;
                 for (o, &v) in values.iter().enumerate() {
-                    dst[o * hw + p] = if relu { v.max(0.0) } else { v };
+                    // SAFETY: (o, p0 + i) is inside this image's [co, hw] output, and each pixel is one task's
+                    unsafe { ys.0.add(o * hw + p0 + i).write(if relu { v.max(0.0) } else { v }) };
                 }
-            }
-        });
+            });
+        }
     }
     y
 }
 
-/// Bytes of quantised patches per product of [`conv3x3`].
-const CONV_PATCH_BYTES: usize = 32 << 20;
+/// Bytes of quantised patches per product of [`conv3x3`] (a few hundred pixels: L2-sized, and reused).
+const CONV_TILE_BYTES: usize = 1 << 20;
+
+/// One [c, hw] image quantised with one scale into `out` [hw, c] (u8, +128); returns the scale.
+fn quantise_image_channels_last(img: &[f32], (c, hw): (usize, usize), out: &mut [u8]) -> f32 {
+    let (max, nan) = img.par_chunks(hw.max(1)).map(|p| (p.iter().fold(0f32, |m, &v| m.max(v.abs())), p.iter().any(|v| v.is_nan()))).reduce(
+        || (0.0, false),
+        |a, b| (a.0.max(b.0), a.1 | b.1),
+    );
+    let mut planes = vec![0u8; img.len()];
+    planes.par_chunks_mut(hw.max(1)).zip(img.par_chunks(hw.max(1))).for_each(|(q, p)| quantise_with(p, q, max, nan));
+    out.par_chunks_mut(c).enumerate().for_each(|(p, dst)| {
+        for (ch, d) in dst.iter_mut().enumerate() {
+            *d = planes[ch * hw + p];
+        }
+    });
+    scale_of(max, nan)
+}
 
 /// `y[m, n] = a · wᵀ + b` for quantised activations `a` of m rows.
 fn product(a: &QuantisedRows, m: usize, w: &PackedWeight, kernel: Kernel) -> Vec<f32> {
+    let mut y = Vec::new();
+    product_into(a, m, w, kernel, &mut y);
+    y
+}
+
+/// [`product`] into `y`, reusing its buffer.
+fn product_into(a: &QuantisedRows, m: usize, w: &PackedWeight, kernel: Kernel, y: &mut Vec<f32>) {
     assert!(Kernel::available().contains(&kernel), "int8 product: this CPU cannot run the {} kernel", kernel.name());
     let n = w.n;
     // every value is written by exactly one tile: no zeroing pass over the output
-    let mut y = Vec::with_capacity(m * n);
+    y.clear();
+    y.reserve(m * n);
     if m == 0 || n == 0 {
-        return y;
+        return;
     }
     let panels = w.blocks().div_ceil(PANEL_BLOCKS);
     let row_items = m.div_ceil(ROWS_PER_ITEM);
@@ -358,7 +406,6 @@ fn product(a: &QuantisedRows, m: usize, w: &PackedWeight, kernel: Kernel) -> Vec
     });
     // SAFETY: the tiles cover every row and channel, and each wrote its values
     unsafe { y.set_len(m * n) };
-    y
 }
 
 /// One work item: rows `rows` of the activations against one panel of the weight.

@@ -200,31 +200,6 @@ impl candle_core::CustomOp1 for Int8Linear<'_> {
     }
 }
 
-/// A 3x3 stride-1 padding-1 convolution as an int8 product ([`Conv2d::forward_int8`]).
-struct Int8Conv3x3<'a> {
-    weight: &'a int8::PackedWeight,
-    relu: bool,
-}
-
-impl candle_core::CustomOp1 for Int8Conv3x3<'_> {
-    fn name(&self) -> &'static str {
-        "int8-conv3x3"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        enter_cpu_kernel("int8-conv3x3")?;
-        let kernel = int8::Kernel::chosen().map_err(candle_core::Error::Msg)?;
-        enter_cpu_kernel(kernel.counter())?;
-        let x = contiguous_slice::<f32>(s, l, "int8 conv")?;
-        let (n, c, h, w) = l.shape().dims4()?;
-        if 9 * c != self.weight.in_features() {
-            bail!("int8 conv: input has {c} channels, the weight takes {} inputs per pixel", self.weight.in_features());
-        }
-        let y = int8::conv3x3(x, (n, c, h, w), self.weight, self.relu, kernel);
-        Ok((CpuStorage::F32(y), Shape::from((n, self.weight.out_features(), h, w))))
-    }
-}
-
 /// `x[m, k] · weightᵀ` with a bf16 copy of the [n, k] weight (x rounded to bf16, f32 accumulation).
 struct Bf16Linear<'a> {
     weight: &'a [half::bf16],
@@ -359,7 +334,6 @@ mod tests {
                 kernel: k,
                 stride,
                 padding: pad,
-                weight_i8: Default::default(),
             };
             let fast = conv.forward(&x).unwrap();
             let reference = conv.forward_candle(&x).unwrap();
@@ -434,7 +408,6 @@ mod tests {
             kernel: 3,
             stride: 2,
             padding: 1,
-            weight_i8: Default::default(),
         };
         check_gradient("strided conv", &Tensor::randn(0f64, 1.0, (1, 2, 4, 5), &dev).unwrap(), |x| conv.forward(x).unwrap());
         let k = Tensor::randn(0f64, 1.0, (1, 2, 7, 8), &dev).unwrap();
@@ -615,15 +588,13 @@ pub struct Conv2d {
     kernel: usize,
     stride: usize,
     padding: usize,
-    /// a 3x3 stride-1 weight as int8, made on first use under `--dtype int8`
-    weight_i8: Arc<OnceLock<Option<int8::PackedWeight>>>,
 }
 
 impl Conv2d {
     pub fn new(vb: VarBuilder, c_in: usize, c_out: usize, kernel: usize, stride: usize, padding: usize, bias: bool) -> Result<Self> {
         let weight = vb.get((c_out, c_in, kernel, kernel), "weight")?;
         let bias = if bias { Some(vb.get(c_out, "bias")?) } else { None };
-        Ok(Self { weight, bias, kernel, stride, padding, weight_i8: Default::default() })
+        Ok(Self { weight, bias, kernel, stride, padding })
     }
 
     /// From a [out, in, k, k] weight and an optional [out] bias.
@@ -632,7 +603,7 @@ impl Conv2d {
         if kh != kw {
             bail!("conv2d: square kernels only, got {kh}x{kw}");
         }
-        Ok(Self { weight, bias, kernel: kh, stride, padding, weight_i8: Default::default() })
+        Ok(Self { weight, bias, kernel: kh, stride, padding })
     }
 
     pub fn weight(&self) -> &Tensor {
@@ -650,9 +621,6 @@ impl Conv2d {
             let y = self.forward_candle(x)?;
             return if relu { y.relu() } else { Ok(y) };
         }
-        if self.kernel == 3 && self.stride == 1 && self.padding == 1 && x.dim(1)? >= SHIFTED_MIN_CHANNELS && int8_product(&[x, &self.weight]) {
-            return self.forward_int8(x, relu);
-        }
         let bf16 = bf16_product(&[x, &self.weight]);
         let op = ConvOp { stride: self.stride, padding: self.padding, relu, bf16 };
         let (x, w) = (x.contiguous()?, self.weight.contiguous()?);
@@ -660,22 +628,6 @@ impl Conv2d {
             Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
             None => x.apply_op2(&w, op),
         }
-    }
-
-    /// `--dtype int8`: the 3x3 stride-1 convolutions (the DPT heads' Winograd ones) as int8 products over per-pixel
-    /// quantised patches (`int8::conv3x3`).
-    fn forward_int8(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        let (co, c, _, _) = self.weight.dims4()?;
-        let weight = self.weight_i8.get_or_init(|| {
-            let w = host_vec::<f32>(&self.weight).unwrap_or_default();
-            let b = match &self.bias {
-                Some(b) => Some(host_vec::<f32>(b).unwrap_or_default()),
-                None => None,
-            };
-            (w.len() == co * c * 9 && b.as_ref().is_none_or(|b| b.len() == co)).then(|| int8::PackedWeight::conv3x3(&w, (co, c), b.as_deref()))
-        });
-        let weight = weight.as_ref().ok_or_else(|| candle_core::Error::Msg("conv2d: cannot read the weight and bias for int8".into()))?;
-        x.contiguous()?.apply_op1_no_bwd(&Int8Conv3x3 { weight, relu })
     }
 
     /// candle's conv2d (devices other than the CPU, dtypes other than f32 / f64), with workarounds for its

@@ -12,6 +12,10 @@
 //! [`PANEL_BLOCKS`]; inside a panel `[k/4][block][16 channels][4 inputs]`, so the kernel reads one contiguous stream
 //! per panel. candle's q8_0 (`QMatMul`) was measured first as the library option; it was no faster than our f32
 //! products on AVX-512 machines (README, `bench --ops`), hence these kernels.
+//!
+//! Only the linears: the DPT heads' 3x3 convolutions were tried through the same kernels (activations per image,
+//! channels last, im2col patches in L2-sized tiles) and were no faster than the f32 Winograd F(2x2, 3x3), which
+//! does 2.25x fewer products (DA3-LARGE, 12 views: head 8.9-10.0 s against 8.5-9.9 s), so they stay f32.
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -156,21 +160,6 @@ impl PackedWeight {
         Self { n, k, data, scales, offsets, bias: bias_padded }
     }
 
-    /// A 3x3 convolution's [co, c, 3, 3] weight (and [co] bias), its inputs reordered to [3, 3, c]: the order of
-    /// [`conv3x3`]'s channels-last patches.
-    pub fn conv3x3(weight: &[f32], (co, c): (usize, usize), bias: Option<&[f32]>) -> Self {
-        assert_eq!(weight.len(), co * c * 9, "int8 conv weight: {} values for {co}x{c}x3x3", weight.len());
-        let mut taps_last = vec![0f32; weight.len()];
-        for (dst, src) in taps_last.chunks_exact_mut(9 * c).zip(weight.chunks_exact(9 * c)) {
-            for (ch, kernel) in src.chunks_exact(9).enumerate() {
-                for (tap, &v) in kernel.iter().enumerate() {
-                    dst[tap * c + ch] = v;
-                }
-            }
-        }
-        Self::new(&taps_last, (co, 9 * c), bias)
-    }
-
     pub fn out_features(&self) -> usize {
         self.n
     }
@@ -273,22 +262,6 @@ fn scale_of(max: f32, nan: bool) -> f32 {
     }
 }
 
-/// [`quantise`] of activations (u8 storage) with a given largest magnitude, vectorised as [`quantise_row`].
-fn quantise_with(x: &[f32], out: &mut [u8], max: f32, nan: bool) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f,avx512bw")]
-        unsafe fn avx512(x: &[f32], out: &mut [u8], max: f32, nan: bool) {
-            quantise_with_store(x, out, max, nan, to_u8)
-        }
-        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
-            // SAFETY: the CPU has the features
-            return unsafe { avx512(x, out, max, nan) };
-        }
-    }
-    quantise_with_store(x, out, max, nan, to_u8)
-}
-
 #[inline(always)]
 fn quantise_with_store<T>(x: &[f32], out: &mut [T], max: f32, nan: bool, store: impl Fn(i32) -> T) {
     if nan || !(max > 0.0 && max.is_finite()) {
@@ -309,89 +282,14 @@ pub fn linear(x: &[f32], (m, k): (usize, usize), w: &PackedWeight, kernel: Kerne
     product(&QuantisedRows::new(x, (m, k)), m, w, kernel)
 }
 
-/// A 3x3 convolution, stride 1, zero padding 1: `x` [n, c, h, w] to [n, co, h, w] (ReLU'd if `relu`), with `w` made
-/// by [`PackedWeight::conv3x3`]. Activations are quantised per image (one scale per image, the usual int8 scheme
-/// for convolutions), channels last, once; each output pixel's 3x3xc patch of those bytes is one row of the
-/// linears' product. (Quantising each patch on its own quantised every input value nine times, which cost as much
-/// as the product.)
-pub fn conv3x3(x: &[f32], (n, c, h, w): (usize, usize, usize, usize), weight: &PackedWeight, relu: bool, kernel: Kernel) -> Vec<f32> {
-    assert_eq!(x.len(), n * c * h * w, "int8 conv: {} values for {n}x{c}x{h}x{w}", x.len());
-    assert_eq!(weight.k, 9 * c, "int8 conv: the weight takes {} inputs per pixel, a 3x3 patch of {c} channels has {}", weight.k, 9 * c);
-    let (co, hw) = (weight.n, h * w);
-    let mut y = vec![0f32; n * co * hw];
-    let stride = (9 * c).div_ceil(4) * 4;
-    let tile_pixels = (CONV_TILE_BYTES / stride).clamp(1, hw.max(1));
-    let (mut image, mut patches, mut pixels) = (vec![0u8; hw * c], Vec::new(), Vec::new());
-    for (img, ys) in x.chunks_exact(c * hw).zip(y.chunks_mut(co * hw)) {
-        let scale = quantise_image_channels_last(img, (c, hw), &mut image);
-        for p0 in (0..hw).step_by(tile_pixels) {
-            let count = tile_pixels.min(hw - p0);
-            patches.resize(count * stride, 128u8);
-            patches.par_chunks_mut(stride).enumerate().for_each(|(i, row)| {
-                let p = p0 + i;
-                let (py, px) = ((p / w) as isize, (p % w) as isize);
-                for (tap, taps) in row[..9 * c].chunks_exact_mut(c).enumerate() {
-                    let (iy, ix) = (py + (tap / 3) as isize - 1, px + (tap % 3) as isize - 1);
-                    if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
-                        taps.fill(128);
-                    } else {
-                        let src = (iy as usize * w + ix as usize) * c;
-                        taps.copy_from_slice(&image[src..src + c]);
-                    }
-                }
-            });
-            let rows = QuantisedRows { stride, data: std::mem::take(&mut patches), scales: vec![scale; count] };
-            product_into(&rows, count, weight, kernel, &mut pixels);
-            patches = rows.data;
-            // back to channels first, with the ReLU
-            let ys = SendPtr(ys.as_mut_ptr());
-            pixels.par_chunks(co).enumerate().for_each(|(i, values)| {
-                let ys = ys;
-                for (o, &v) in values.iter().enumerate() {
-                    // SAFETY: (o, p0 + i) is inside this image's [co, hw] output, and each pixel is one task's
-                    unsafe { ys.0.add(o * hw + p0 + i).write(if relu { v.max(0.0) } else { v }) };
-                }
-            });
-        }
-    }
-    y
-}
-
-/// Bytes of quantised patches per product of [`conv3x3`] (a few hundred pixels: L2-sized, and reused).
-const CONV_TILE_BYTES: usize = 1 << 20;
-
-/// One [c, hw] image quantised with one scale into `out` [hw, c] (u8, +128); returns the scale.
-fn quantise_image_channels_last(img: &[f32], (c, hw): (usize, usize), out: &mut [u8]) -> f32 {
-    let (max, nan) = img.par_chunks(hw.max(1)).map(|p| (p.iter().fold(0f32, |m, &v| m.max(v.abs())), p.iter().any(|v| v.is_nan()))).reduce(
-        || (0.0, false),
-        |a, b| (a.0.max(b.0), a.1 | b.1),
-    );
-    let mut planes = vec![0u8; img.len()];
-    planes.par_chunks_mut(hw.max(1)).zip(img.par_chunks(hw.max(1))).for_each(|(q, p)| quantise_with(p, q, max, nan));
-    out.par_chunks_mut(c).enumerate().for_each(|(p, dst)| {
-        for (ch, d) in dst.iter_mut().enumerate() {
-            *d = planes[ch * hw + p];
-        }
-    });
-    scale_of(max, nan)
-}
-
 /// `y[m, n] = a · wᵀ + b` for quantised activations `a` of m rows.
 fn product(a: &QuantisedRows, m: usize, w: &PackedWeight, kernel: Kernel) -> Vec<f32> {
-    let mut y = Vec::new();
-    product_into(a, m, w, kernel, &mut y);
-    y
-}
-
-/// [`product`] into `y`, reusing its buffer.
-fn product_into(a: &QuantisedRows, m: usize, w: &PackedWeight, kernel: Kernel, y: &mut Vec<f32>) {
     assert!(Kernel::available().contains(&kernel), "int8 product: this CPU cannot run the {} kernel", kernel.name());
     let n = w.n;
     // every value is written by exactly one tile: no zeroing pass over the output
-    y.clear();
-    y.reserve(m * n);
+    let mut y = Vec::with_capacity(m * n);
     if m == 0 || n == 0 {
-        return;
+        return y;
     }
     let panels = w.blocks().div_ceil(PANEL_BLOCKS);
     let row_items = m.div_ceil(ROWS_PER_ITEM);
@@ -406,6 +304,7 @@ fn product_into(a: &QuantisedRows, m: usize, w: &PackedWeight, kernel: Kernel, y
     });
     // SAFETY: the tiles cover every row and channel, and each wrote its values
     unsafe { y.set_len(m * n) };
+    y
 }
 
 /// One work item: rows `rows` of the activations against one panel of the weight.
@@ -543,48 +442,6 @@ mod tests {
                 assert!(y == expected, "{} kernel differs from the integer product at {m}x{n}x{k}", kernel.name());
             }
         }
-    }
-
-    #[test]
-    fn the_convolution_is_close_to_f32_on_every_kernel() {
-        let (n, c, h, w, co) = (2, 8, 5, 7, 20);
-        let (x, weight, bias) = (values(n * c * h * w, 7), values(co * c * 9, 8), values(co, 9));
-        let packed = PackedWeight::conv3x3(&weight, (co, c), Some(&bias));
-        let reference = |relu: bool| -> Vec<f32> {
-            let mut y = vec![0f32; n * co * h * w];
-            for (i, o, py, px) in grid(n, co, h, w) {
-                let mut v = bias[o];
-                for ch in 0..c {
-                    for tap in 0..9 {
-                        let (iy, ix) = (py as isize + tap as isize / 3 - 1, px as isize + tap as isize % 3 - 1);
-                        if iy >= 0 && ix >= 0 && iy < h as isize && ix < w as isize {
-                            v += x[((i * c + ch) * h + iy as usize) * w + ix as usize] * weight[(o * c + ch) * 9 + tap];
-                        }
-                    }
-                }
-                y[((i * co + o) * h + py) * w + px] = if relu { v.max(0.0) } else { v };
-            }
-            y
-        };
-        for relu in [false, true] {
-            let expected = reference(relu);
-            let first = conv3x3(&x, (n, c, h, w), &packed, relu, Kernel::Scalar);
-            let worst = first.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-            // 72 products of values in [-1, 1]: an error of about sqrt(72) / 127 at most; a wrong tap order or
-            // border is of order 1
-            assert!(worst < 0.08 && worst > 0.0, "largest error {worst} (relu {relu})");
-            if relu {
-                assert!(first.iter().all(|&v| v >= 0.0) && first.iter().any(|&v| v > 0.0));
-            }
-            for kernel in Kernel::available() {
-                assert!(conv3x3(&x, (n, c, h, w), &packed, relu, kernel) == first, "{} kernel differs", kernel.name());
-            }
-        }
-    }
-
-    /// (image, channel, row, column) of every output value.
-    fn grid(n: usize, co: usize, h: usize, w: usize) -> impl Iterator<Item = (usize, usize, usize, usize)> {
-        (0..n).flat_map(move |i| (0..co).flat_map(move |o| (0..h).flat_map(move |y| (0..w).map(move |x| (i, o, y, x)))))
     }
 
     #[test]

@@ -5,6 +5,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::attention::scaled_dot_product_attention;
+use super::checkpoint::param;
 use super::ops::{add_scaled, gelu_erf, linear, LayerNorm, Linear};
 use super::rope::RopeTables;
 use crate::config::FfnKind;
@@ -120,8 +121,8 @@ impl Block {
     /// x: [batch, tokens, dim]
     pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
         let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
-        let x = add_scaled(x, &a, &self.ls1)?;
+        let x = add_scaled(x, &a, &param(&self.ls1))?;
         let f = self.mlp.forward(&self.norm2.forward(&x)?)?;
-        add_scaled(&x, &f, &self.ls2)
+        add_scaled(&x, &f, &param(&self.ls2))
     }
 }

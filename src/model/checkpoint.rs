@@ -6,7 +6,7 @@
 //! piece uses are collected in a per-thread sink and added by [`backward`], the training code's replacement for
 //! `loss.backward()`.
 
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -18,6 +18,35 @@ pub type Piece = Arc<dyn Fn(&[Tensor]) -> anyhow::Result<Vec<Tensor>> + Send + S
 thread_local! {
     /// Parameter gradients produced inside checkpointed pieces during the running backward.
     static SINK: RefCell<HashMap<TensorId, Tensor>> = RefCell::new(HashMap::new());
+    /// Whether this thread is running a checkpointed piece's forward, whose graph is thrown away.
+    static FORWARD_ONLY: Cell<bool> = const { Cell::new(false) };
+}
+
+/// A parameter as the layers use it: inside a checkpointed piece's forward, a detached twin (zero-copy: the same
+/// storage, no graph), so the piece runs the untracked kernels (fused LayerNorm and softmax, the banded f32
+/// linears, the blocked attention) instead of building a graph through the parameters that is dropped at once.
+/// Everywhere else (inference, and the recomputation in the backward), the parameter itself.
+pub fn param(t: &Tensor) -> Tensor {
+    if FORWARD_ONLY.with(Cell::get) {
+        t.detach()
+    } else {
+        t.clone()
+    }
+}
+
+/// Sets [`FORWARD_ONLY`] for its lifetime and restores the previous value (pieces can nest).
+struct ForwardOnly(bool);
+
+impl ForwardOnly {
+    fn enter() -> Self {
+        Self(FORWARD_ONLY.with(|f| f.replace(true)))
+    }
+}
+
+impl Drop for ForwardOnly {
+    fn drop(&mut self) {
+        FORWARD_ONLY.with(|f| f.set(self.0));
+    }
 }
 
 /// `loss.backward()` plus the parameter gradients of every checkpointed piece on the way. `params` are the
@@ -42,9 +71,12 @@ pub fn backward(loss: &Tensor, params: &[Var]) -> Result<GradStore> {
 /// kept. Inputs and outputs are any number of tensors of one dtype, on any device (the op is a
 /// [`custom_grad`](super::custom_grad) pass-through: nothing in it is device-specific).
 pub fn checkpoint(inputs: &[Tensor], piece: Piece) -> anyhow::Result<Vec<Tensor>> {
-    // the forward runs on detached inputs: the piece's own graph (through its parameters) is dropped with it
+    // the forward runs on detached inputs and detached parameters ([`param`]): no graph is built
     let detached: Vec<Tensor> = inputs.iter().map(|t| t.detach()).collect();
-    let outputs: Vec<Tensor> = piece(&detached)?.iter().map(|t| t.detach()).collect();
+    let outputs: Vec<Tensor> = {
+        let _untracked = ForwardOnly::enter();
+        piece(&detached)?.iter().map(|t| t.detach()).collect()
+    };
     let in_shapes: Vec<Shape> = inputs.iter().map(|t| t.shape().clone()).collect();
     let out_shapes: Vec<Shape> = outputs.iter().map(|t| t.shape().clone()).collect();
     let backward_shapes = out_shapes.clone();
@@ -155,5 +187,47 @@ mod tests {
             }
         }
         assert_eq!(ck[0].dtype(), DType::F64);
+    }
+
+    /// The forward of a checkpointed piece sees detached parameters (so it takes the untracked kernels), the
+    /// recomputation in the backward the tracked ones; with layers whose untracked kernels differ from the tracked
+    /// path (the banded f32 linear, the fused LayerNorm), the gradients still match the piece run directly.
+    #[test]
+    fn the_forward_runs_on_detached_parameters_and_the_gradients_still_match() {
+        use crate::model::ops::{linear, LayerNorm};
+        use candle_core::Module;
+        let dev = Device::Cpu;
+        let map = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&map, DType::F32, &dev);
+        let (fc, norm) = (linear(vb.pp("fc"), 8, 6).unwrap(), LayerNorm::new(vb.pp("norm"), 6, 1e-6).unwrap());
+        for v in map.all_vars() {
+            v.set(&Tensor::randn(0f32, 0.5, v.shape(), &dev).unwrap().broadcast_add(&Tensor::new(0.2f32, &dev).unwrap()).unwrap()).unwrap();
+        }
+        let probe = map.all_vars()[0].as_tensor().clone();
+        let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let record = seen.clone();
+        let piece: Piece = Arc::new(move |ins: &[Tensor]| {
+            record.lock().unwrap().push(param(&probe).track_op());
+            Ok(vec![norm.forward(&fc.forward(&ins[0])?)?.tanh()?])
+        });
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 8), &dev).unwrap()).unwrap();
+        let direct = piece(&[x.as_tensor().clone()]).unwrap();
+        let ck = checkpoint(&[x.as_tensor().clone()], piece.clone()).unwrap();
+        let loss = |o: &Tensor| o.sqr().unwrap().sum_all().unwrap();
+        let g1 = loss(&direct[0]).backward().unwrap();
+        let mut params = map.all_vars();
+        params.push(x.clone());
+        let g2 = backward(&loss(&ck[0]), &params).unwrap();
+        // direct run: tracked; checkpointed forward: detached; recomputation in the backward: tracked
+        assert_eq!(*seen.lock().unwrap(), [true, false, true]);
+        for v in &params {
+            let a = g1.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let b = g2.get(v.as_tensor()).expect("gradient lost").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (p, q) in a.iter().zip(&b) {
+                assert!((p - q).abs() <= 1e-4 * (1.0 + p.abs()), "{p} vs {q}");
+            }
+        }
+        let (a, b) = (direct[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(), ck[0].flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert!(a.iter().zip(&b).all(|(p, q)| (p - q).abs() < 1e-5), "the untracked forward changed the values");
     }
 }

@@ -8,6 +8,7 @@ use std::sync::{Arc, OnceLock};
 
 use super::blas::{self, gemm_into, one, zero, Precision, Threads};
 use super::dispatch::{cpu_kernels, enter_cpu_kernel};
+use super::checkpoint::param;
 use super::int8;
 use super::winograd::{self, Conv3x3, Tiling};
 
@@ -33,11 +34,12 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.contiguous()?;
+        let (weight, bias) = (param(&self.weight), param(&self.bias));
         // candle's fused kernel records no gradient (and has no f64); those cases take the composed form
-        if x.track_op() || self.weight.track_op() || self.bias.track_op() || x.dtype() == candle_core::DType::F64 {
-            candle_nn::ops::layer_norm_slow(&x, &self.weight, &self.bias, self.eps)
+        if x.track_op() || weight.track_op() || bias.track_op() || x.dtype() == candle_core::DType::F64 {
+            candle_nn::ops::layer_norm_slow(&x, &weight, &bias, self.eps)
         } else {
-            candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps)
+            candle_nn::ops::layer_norm(&x, &weight, &bias, self.eps)
         }
     }
 }
@@ -112,10 +114,13 @@ impl Module for Linear {
                 bail!("linear: cannot read the {n}x{k} weight for bf16");
             }
             x2.contiguous()?.apply_op1_no_bwd(&Bf16Linear { weight: weight.as_slice(), n, k })?.broadcast_add(&self.bias)?
-        } else if untracked_cpu_f32(&[&x2, &self.weight, &self.bias]) {
-            x2.contiguous()?.apply_op3_no_bwd(&self.weight.contiguous()?, &self.bias.contiguous()?, &F32Linear)?
         } else {
-            x2.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?
+            let (weight, bias) = (param(&self.weight), param(&self.bias));
+            if untracked_cpu_f32(&[&x2, &weight, &bias]) {
+                x2.contiguous()?.apply_op3_no_bwd(&weight.contiguous()?, &bias.contiguous()?, &F32Linear)?
+            } else {
+                x2.matmul(&weight.t()?)?.broadcast_add(&bias)?
+            }
         };
         let mut out_dims = lead.to_vec();
         out_dims.push(self.weight.dim(0)?);
@@ -623,9 +628,9 @@ impl Conv2d {
         }
         let bf16 = bf16_product(&[x, &self.weight]);
         let op = ConvOp { stride: self.stride, padding: self.padding, relu, bf16 };
-        let (x, w) = (x.contiguous()?, self.weight.contiguous()?);
+        let (x, w) = (x.contiguous()?, param(&self.weight).contiguous()?);
         match &self.bias {
-            Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
+            Some(b) => x.apply_op3(&w, &param(b).contiguous()?, op),
             None => x.apply_op2(&w, op),
         }
     }
@@ -1135,9 +1140,9 @@ impl Module for PatchConvTranspose2d {
         let (_, c_out, k, _) = self.weight.dims4()?;
         debug_assert_eq!(k, self.kernel);
         let pixels = x.permute((0, 2, 3, 1))?.reshape((n * h * w, c))?;
-        let y = pixels.matmul(&self.weight.reshape((c, c_out * k * k))?)?; // [n*h*w, c_out*k*k]
+        let y = pixels.matmul(&param(&self.weight).reshape((c, c_out * k * k))?)?; // [n*h*w, c_out*k*k]
         let y = y.reshape((n, h, w, c_out, k, k))?.permute((0, 3, 1, 4, 2, 5))?; // [n, c_out, h, k, w, k]
-        y.reshape((n, c_out, h * k, w * k))?.broadcast_add(&self.bias.reshape((1, c_out, 1, 1))?)
+        y.reshape((n, c_out, h * k, w * k))?.broadcast_add(&param(&self.bias).reshape((1, c_out, 1, 1))?)
     }
 }
 

@@ -126,6 +126,13 @@ pub(super) fn uv_pos_embed_parts(
     img_w: usize,
     device: &Device,
 ) -> anyhow::Result<(Tensor, Tensor)> {
+    let (u, v) = uv_pos_embed_values(channels, h, w, img_h, img_w)?;
+    let half = channels / 2;
+    Ok((Tensor::from_vec(u, (1, half, 1, w), device)?, Tensor::from_vec(v, (1, half, h, 1), device)?))
+}
+
+/// The values of [`uv_pos_embed_parts`]: [c/2, w] and [c/2, h], row-major.
+fn uv_pos_embed_values(channels: usize, h: usize, w: usize, img_h: usize, img_w: usize) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
     ensure!(channels % 4 == 0 && channels > 0, "UV positional embedding needs a channel count divisible by 4, got {channels}");
     ensure!(h > 0 && w > 0 && img_h > 0 && img_w > 0, "UV positional embedding needs non-empty sizes");
     let aspect = img_w as f64 / img_h as f64;
@@ -146,21 +153,67 @@ pub(super) fn uv_pos_embed_parts(
         }
         out
     };
-    let half = channels / 2;
-    let pe_u = Tensor::from_vec(sincos(&u), (1, half, 1, w), device)?;
-    let pe_v = Tensor::from_vec(sincos(&v), (1, half, h, 1), device)?;
-    Ok((pe_u, pe_v))
+    Ok((sincos(&u), sincos(&v)))
 }
 
-/// `x + 0.1·pe` for an NCHW map (the reference's `_add_pos_embed`), adding each half of the embedding by
-/// broadcasting so that no full-size embedding tensor is built.
+/// `x + 0.1·pe` for an NCHW map (the reference's `_add_pos_embed`). f32 on the CPU, tracked or not: one parallel pass
+/// ([`AddPosEmbed`]; candle's broadcast adds of the two halves and the concatenation were three single-threaded
+/// passes over the full-resolution maps of the head); elsewhere each half of the embedding added by broadcasting.
 pub(super) fn add_pos_embed(x: &Tensor, img_h: usize, img_w: usize) -> anyhow::Result<Tensor> {
     let (_, c, h, w) = x.dims4()?;
+    if crate::model::dispatch::cpu_kernels(x.device()) && x.dtype() == candle_core::DType::F32 {
+        let (u, v) = uv_pos_embed_values(c, h, w, img_h, img_w)?;
+        return Ok(x.contiguous()?.apply_op1(AddPosEmbed { u, v })?);
+    }
     let (pe_u, pe_v) = uv_pos_embed_parts(c, h, w, img_h, img_w, x.device())?;
     let half = c / 2;
     let first = x.narrow(1, 0, half)?.broadcast_add(&pe_u.to_dtype(x.dtype())?)?;
     let second = x.narrow(1, half, half)?.broadcast_add(&pe_v.to_dtype(x.dtype())?)?;
     Ok(Tensor::cat(&[first, second], 1)?)
+}
+
+/// `x + pe` over a contiguous f32 [n, c, h, w] map, pe's halves given as [c/2, w] (constant along rows) and [c/2, h]
+/// (constant along columns); its gradient is the identity.
+struct AddPosEmbed {
+    u: Vec<f32>,
+    v: Vec<f32>,
+}
+
+impl candle_core::CustomOp1 for AddPosEmbed {
+    fn name(&self) -> &'static str {
+        "add-pos-embed"
+    }
+
+    fn cpu_fwd(&self, s: &candle_core::CpuStorage, l: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        crate::model::dispatch::enter_cpu_kernel("add-pos-embed")?;
+        let x = crate::model::ops::contiguous_slice::<f32>(s, l, "positional embedding")?;
+        let (_, c, h, w) = l.shape().dims4()?;
+        let half = c / 2;
+        if self.u.len() != half * w || self.v.len() != half * h {
+            candle_core::bail!("positional embedding: {} / {} values for a {c}x{h}x{w} map", self.u.len(), self.v.len());
+        }
+        let mut y = vec![0f32; x.len()];
+        if !y.is_empty() {
+            y.par_chunks_mut(h * w).zip(x.par_chunks(h * w)).enumerate().for_each(|(plane, (out, src))| {
+                let ch = plane % c;
+                for (r, (out_row, src_row)) in out.chunks_exact_mut(w).zip(src.chunks_exact(w)).enumerate() {
+                    if ch < half {
+                        let pe = &self.u[ch * w..(ch + 1) * w];
+                        out_row.iter_mut().zip(src_row).zip(pe).for_each(|((o, &v), &p)| *o = v + p);
+                    } else {
+                        let pe = self.v[(ch - half) * h + r];
+                        out_row.iter_mut().zip(src_row).for_each(|(o, &v)| *o = v + pe);
+                    }
+                }
+            });
+        }
+        Ok((candle_core::CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad_res.clone()))
+    }
 }
 
 pub(super) fn conv(cin: usize, cout: usize, k: usize, stride: usize, bias: bool, vb: VarBuilder) -> candle_core::Result<Conv2d> {
@@ -515,6 +568,19 @@ mod tests {
         let v = linspace_f32(-0.5, 0.5, 5);
         assert_eq!(v, vec![-0.5, -0.25, 0.0, 0.25, 0.5]);
         assert_eq!(linspace_f32(0.3, 0.7, 1), vec![0.3f32]);
+    }
+
+    #[test]
+    fn the_fused_positional_embedding_is_the_broadcast_sum_and_passes_gradients_through() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 8, 5, 7), &dev).unwrap()).unwrap();
+        let fused = add_pos_embed(x.as_tensor(), 28, 56).unwrap();
+        let full = x.as_tensor().broadcast_add(&uv_pos_embed(8, 5, 7, 28, 56, &dev).unwrap()).unwrap();
+        let (a, b) = (fused.flatten_all().unwrap().to_vec1::<f32>().unwrap(), full.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert_eq!(a, b);
+        let grads = (&fused * 3.0).unwrap().sum_all().unwrap().backward().unwrap();
+        let g = grads.get(x.as_tensor()).expect("no gradient through the embedding").flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(g.iter().all(|&v| v == 3.0));
     }
 
     #[test]

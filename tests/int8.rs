@@ -46,10 +46,11 @@ fn int8_linears_stay_close_to_f32_and_are_taken() {
     let (g, calls) = gap(&model, &images);
     eprintln!("tiny any-view fixture: {g} ({calls} int8 products, {} kernel)", Kernel::chosen().unwrap().name());
     assert!(calls > 0, "the int8 path was not taken");
-    // measured: depth median 3.8e-3, p99 1.8e-2, ray 0.034 deg, rotation 1.73 deg, translation 2.0e-2
+    // measured (weights per output channel, activations per token): depth median 5.0e-3, p99 2.3e-2, ray 0.034 deg,
+    // rotation 3.2 deg, translation 1.4e-2
     assert!(g.depth_median < 1e-2 && g.depth_p99 < 5e-2, "{g}");
     assert!(g.ray_max_deg.unwrap() < 0.2, "{g}");
-    assert!(g.rotation_max_deg.unwrap() < 4.0 && g.translation_max.unwrap() < 5e-2, "{g}");
+    assert!(g.rotation_max_deg.unwrap() < 6.5 && g.translation_max.unwrap() < 5e-2, "{g}");
 
     // DA3-LARGE-sized random weights; with random weights the camera decoder's raw quaternion is short, so small
     // changes of its input turn into degrees (bf16 gave 0.64 deg there): the camera bounds are loose, the depth ones
@@ -61,9 +62,9 @@ fn int8_linears_stay_close_to_f32_and_are_taken() {
     let (g, calls) = gap(&model, &images);
     eprintln!("DA3-LARGE-sized, random weights, 2 views of 56x56: {g} ({calls} int8 products)");
     assert!(calls >= 24 * 4, "{calls} int8 products: every backbone linear should be one");
-    // measured: depth median 8.3e-5, p99 3.0e-4, ray 0.22 deg, rotation 4.1 deg, translation 6.7e-2 (with a random
-    // input instead, the rotation ranged 3.4-15 deg: the degenerate camera amplifies any change, so its bound only
-    // catches a broken path; the depth and ray bounds are the tight ones)
+    // measured: depth median 8.1e-5, p99 3.2e-4, ray 0.23 deg, rotation 7.2 deg, translation 5.5e-2 (with a random
+    // input instead, the rotation ranged 3.4-15 deg under q8_0: the degenerate camera amplifies any change, so its
+    // bound only catches a broken path; the depth and ray bounds are the tight ones)
     assert!(g.depth_median < 1e-3 && g.depth_p99 < 2e-3, "{g}");
     assert!(g.ray_max_deg.unwrap() < 1.0, "{g}");
     assert!(g.rotation_max_deg.unwrap() < 20.0 && g.translation_max.unwrap() < 0.2, "{g}");

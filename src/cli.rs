@@ -16,7 +16,7 @@ pub struct ComputeArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Precision of the network's matrix products: f32; bf16 (bf16 operands, f32 accumulation; needs an MKL build
-    /// and a CPU with AMX-BF16 or AVX512-BF16); or int8 (the linears as q8_0 integer products, CPU only).
+    /// and a CPU with AMX-BF16 or AVX512-BF16); or int8 (the linears as int8 products: weights per output channel, activations per token; CPU only).
     #[arg(long, default_value = "f32")]
     pub dtype: String,
     /// cpu, or cuda[:N] when built with `--features cuda`.

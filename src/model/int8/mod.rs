@@ -10,8 +10,9 @@
 //!
 //! Packed weight layout: output channels in blocks of 16 (one 512-bit register of i32 lanes), blocks in panels of
 //! [`PANEL_BLOCKS`]; inside a panel `[k/4][block][16 channels][4 inputs]`, so the kernel reads one contiguous stream
-//! per panel. candle's q8_0 (`QMatMul`) was measured first as the library option; it was no faster than our f32
-//! products on AVX-512 machines (README, `bench --ops`), hence these kernels.
+//! per panel. candle's q8_0 (`QMatMul`) was measured first as the library option: its AVX2 dot products, even on
+//! AVX512-VNNI CPUs, were 2.8-3.2x slower than these kernels and gained little over our f32 network (README,
+//! `bench --ops`).
 //!
 //! Only the linears: the DPT heads' 3x3 convolutions were tried through the same kernels (activations per image,
 //! channels last, im2col patches in L2-sized tiles) and were no faster than the f32 Winograd F(2x2, 3x3), which

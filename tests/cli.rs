@@ -302,7 +302,8 @@ fn bench_ops_times_every_piece_of_a_block() {
     assert!(o.status.success(), "{}", stderr(&o));
     let out = String::from_utf8_lossy(&o.stdout);
     let pieces = [
-        "block per view", "block across views", "qkv", "proj", "fc1", "fc2", "qkv q8_0 (candle)", "fc1 q8_0 (candle)", "gelu", "layernorm",
+        "block per view", "block across views", "qkv", "proj", "fc1", "fc2", "qkv q8_0 (candle)", "fc1 q8_0 (candle)", "qkv int8 (ours)",
+        "fc1 int8 (ours)", "proj int8 (ours)", "fc2 int8 (ours)", "gelu", "layernorm",
         "attention per view", "attention across views",
     ];
     let lines: Vec<&str> = out.lines().collect();

@@ -342,4 +342,23 @@ fn generic_ops_mode_announces_itself_and_reconstructs_the_same_cameras() {
     for (x, y) in a.iter().zip(&b) {
         assert!((x - y).abs() <= 1e-3 * x.abs().max(1.0), "fast {x} vs generic {y}");
     }
+    // `--dtype int8` on the generic path (what a CUDA tensor takes): the int8 kernels are CPU-only, so the linears
+    // take the generic f32 product and give the generic f32 run's cameras exactly
+    let mut c = bin();
+    c.arg("reconstruct").arg(repo("fixtures/examples")).arg("--model").arg(tiny_model()).arg("-o").arg(dir.join("generic-int8"));
+    let int8 = c.args(["--process-res", "98", "--threads", "2", "--export", "cameras", "--dtype", "int8"]).env("NODRIFT3R_GENERIC_OPS", "1").output().unwrap();
+    assert!(int8.status.success(), "{}", stderr(&int8));
+    assert_eq!(cameras(&dir.join("generic-int8")), b, "int8 on the generic path changed the result");
+}
+
+#[test]
+fn an_unknown_int8_kernel_name_is_a_clear_error() {
+    let dir = temp_dir("int8-kernel");
+    for (value, needle) in [("vnni9000", "not a kernel"), ("", "not a kernel")] {
+        let out = dir.join(format!("out-{}", value.len()));
+        let mut c = bin();
+        c.arg("reconstruct").arg(repo("fixtures/examples")).arg("--model").arg(tiny_model()).arg("-o").arg(&out);
+        let o = c.args(["--process-res", "98", "--dtype", "int8"]).env("NODRIFT3R_INT8_KERNEL", value).output().unwrap();
+        assert_clean_failure(&o, &out, &["NODRIFT3R_INT8_KERNEL", needle]);
+    }
 }

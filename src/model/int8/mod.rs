@@ -57,6 +57,12 @@ impl Kernel {
     /// The kernel `--dtype int8` runs: [`Kernel::best`], or the one named by `NODRIFT3R_INT8_KERNEL`
     /// (`avx512vnni` | `avxvnni` | `avx2` | `scalar`; to measure a slower kernel on a CPU that has a faster one).
     pub fn chosen() -> Result<Self, String> {
+        // read once: every int8 product asks
+        static CHOSEN: std::sync::OnceLock<Result<Kernel, String>> = std::sync::OnceLock::new();
+        CHOSEN.get_or_init(Self::from_env).clone()
+    }
+
+    fn from_env() -> Result<Self, String> {
         let Some(name) = std::env::var_os(KERNEL_ENV) else { return Ok(Self::best()) };
         let kernel = match name.to_str() {
             Some("avx512vnni") => Self::Avx512Vnni,
@@ -250,24 +256,9 @@ fn quantise<T>(x: &[f32], out: &mut [T], store: impl Fn(i32) -> T) -> f32 {
     // branch-free passes, so they vectorise: the largest magnitude, and whether any value is NaN
     let max = x.iter().fold(0f32, |m, &v| m.max(v.abs()));
     let nan = x.iter().fold(false, |f, &v| f | v.is_nan());
-    quantise_with_store(x, out, max, nan, store);
-    scale_of(max, nan)
-}
-
-/// The scale of values whose largest magnitude is `max` (see [`quantise`]).
-fn scale_of(max: f32, nan: bool) -> f32 {
-    if nan || !max.is_finite() {
-        f32::NAN
-    } else {
-        max / 127.0
-    }
-}
-
-#[inline(always)]
-fn quantise_with_store<T>(x: &[f32], out: &mut [T], max: f32, nan: bool, store: impl Fn(i32) -> T) {
     if nan || !(max > 0.0 && max.is_finite()) {
         out.iter_mut().for_each(|o| *o = store(0));
-        return;
+        return if max == 0.0 && !nan { 0.0 } else { f32::NAN };
     }
     let inv = 127.0 / max;
     // adding and taking off 1.5 * 2^23 rounds to the nearest integer (ties to even) with plain adds
@@ -275,6 +266,7 @@ fn quantise_with_store<T>(x: &[f32], out: &mut [T], max: f32, nan: bool, store: 
     for (o, &v) in out.iter_mut().zip(x) {
         *o = store((((v * inv + ROUND) - ROUND) as i32).clamp(-127, 127));
     }
+    max / 127.0
 }
 
 /// `y[m, n] = x[m, k] · wᵀ + b` through `kernel` (which the CPU must run: see [`Kernel::available`]).

@@ -1,36 +1,154 @@
-//! The process allocator: the system's, with every large block advised to transparent huge pages.
+//! The process allocator: the system's, with every large block advised to transparent huge pages, and the
+//! large blocks a forward pass frees kept for the next buffer of the same size.
 //!
 //! A forward pass makes hundreds of fresh buffers of tens of MB (a block's MLP activation is 50 MB at 12 views).
 //! The system allocator maps each one anew, and the first write to each 4 KiB page faults into the kernel: on the
 //! VMs measured that cost ~1.7 µs a page, more than the op that wrote it (a 50 MB copy took 51 ms, 10 ms with huge
-//! pages). Advised blocks fault once per 2 MiB instead. Linux only (elsewhere this is the system allocator), and
-//! only where THP is in `madvise` or `always` mode; the binary installs it as its `#[global_allocator]`.
+//! pages). Advised blocks fault once per 2 MiB instead. Even so, the kernel zeroes every fresh huge page, and
+//! the DPT heads' maps (100 MB a tensor at 6 views) are allocated and freed conv after conv: that zeroing was a
+//! fifth of the head's time. So freed blocks of [`CACHE_FROM`] or more stay mapped, up to [`CACHE_BYTES`] in
+//! all, and an allocation of the same rounded size takes the most recent one back (layers repeat their shapes).
+//! Linux only (elsewhere this is the system allocator), and the advice only where THP is in `madvise` or `always`
+//! mode; the binary installs it as its `#[global_allocator]`.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::Mutex;
 
 /// Blocks from this size on are advised (smaller ones rarely cover a whole aligned huge page).
 const ADVISE_FROM: usize = 4 << 20;
 const HUGE_PAGE: usize = 2 << 20;
 
+/// Blocks from this size on are rounded up to whole huge pages and recycled.
+const CACHE_FROM: usize = 4 << 20;
+/// The most freed bytes kept mapped: bounds what the cache adds to the resident set.
+const CACHE_BYTES: usize = 1 << 30;
+/// The most freed blocks kept.
+const CACHE_SLOTS: usize = 64;
+/// Alignment of every recycled block, so that any request up to it can take any block of its size.
+const CACHE_ALIGN: usize = 4096;
+
 pub struct HugePageAlloc;
 
-// SAFETY: every call is forwarded to `System` with the same arguments; the advice only changes how the kernel
-// backs the pages of a block the caller owns.
+/// Freed large blocks, oldest first: (address, rounded size). A fixed array: the allocator cannot allocate.
+struct FreeBlocks {
+    blocks: [(usize, usize); CACHE_SLOTS],
+    len: usize,
+    bytes: usize,
+}
+
+static FREE_BLOCKS: Mutex<FreeBlocks> = Mutex::new(FreeBlocks { blocks: [(0, 0); CACHE_SLOTS], len: 0, bytes: 0 });
+
+/// The rounded size and layout a recycled request is served with, or `None` for one the system serves as asked.
+fn recycled_layout(layout: Layout) -> Option<Layout> {
+    (cfg!(target_os = "linux") && layout.size() >= CACHE_FROM && layout.align() <= CACHE_ALIGN)
+        .then(|| Layout::from_size_align(layout.size().next_multiple_of(HUGE_PAGE), CACHE_ALIGN).ok())
+        .flatten()
+}
+
+impl FreeBlocks {
+    fn lock() -> std::sync::MutexGuard<'static, FreeBlocks> {
+        // a panic elsewhere while holding it leaves the list consistent (every update is one assignment group)
+        FREE_BLOCKS.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// The most recently freed block of exactly `size` bytes, taken out of the list; without one, the oldest
+    /// blocks go back to the system until `size` bytes are released (or none are left), so that the fresh block
+    /// the caller maps next does not add to the resident set: the cache never raises the peak.
+    fn take_or_release(&mut self, size: usize) -> Option<*mut u8> {
+        if let Some(at) = (0..self.len).rev().find(|&i| self.blocks[i].1 == size) {
+            let (ptr, _) = self.remove(at);
+            return Some(ptr as *mut u8);
+        }
+        let mut released = 0;
+        while released < size && self.len > 0 {
+            let (old, old_size) = self.remove(0);
+            released += old_size;
+            // SAFETY: every kept block was allocated by `System` with this layout and has no owner
+            unsafe { System.dealloc(old as *mut u8, Layout::from_size_align_unchecked(old_size, CACHE_ALIGN)) };
+        }
+        None
+    }
+
+    fn remove(&mut self, at: usize) -> (usize, usize) {
+        let block = self.blocks[at];
+        self.blocks.copy_within(at + 1..self.len, at);
+        self.len -= 1;
+        self.bytes -= block.1;
+        block
+    }
+
+    /// Keeps `(ptr, size)`, handing the oldest blocks back to the system while the list is over its bounds.
+    ///
+    /// # Safety
+    /// `ptr` was allocated by `System` with `Layout(size, CACHE_ALIGN)` and is no longer used by anyone.
+    unsafe fn keep(&mut self, ptr: *mut u8, size: usize) {
+        if size > CACHE_BYTES {
+            // SAFETY: as the caller promises
+            unsafe { System.dealloc(ptr, Layout::from_size_align_unchecked(size, CACHE_ALIGN)) };
+            return;
+        }
+        while self.len == CACHE_SLOTS || self.bytes + size > CACHE_BYTES {
+            let (old, old_size) = self.remove(0);
+            // SAFETY: every kept block satisfies this function's contract
+            unsafe { System.dealloc(old as *mut u8, Layout::from_size_align_unchecked(old_size, CACHE_ALIGN)) };
+        }
+        self.blocks[self.len] = (ptr as usize, size);
+        self.len += 1;
+        self.bytes += size;
+    }
+}
+
+// SAFETY: requests below CACHE_FROM are forwarded to `System` unchanged; larger ones are served by blocks that
+// `System` allocated with a size and alignment at least the request's, each handed to one owner at a time (the
+// list is behind a lock), and returned to the list or to `System` with the layout it was allocated with. The
+// advice only changes how the kernel backs the pages of a block the caller owns.
 unsafe impl GlobalAlloc for HugePageAlloc {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        advise(System.alloc(layout), layout.size())
+        let Some(rounded) = recycled_layout(layout) else {
+            return advise(System.alloc(layout), layout.size());
+        };
+        if let Some(ptr) = FreeBlocks::lock().take_or_release(rounded.size()) {
+            return ptr;
+        }
+        advise(System.alloc(rounded), rounded.size())
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        advise(System.alloc_zeroed(layout), layout.size())
+        let Some(rounded) = recycled_layout(layout) else {
+            return advise(System.alloc_zeroed(layout), layout.size());
+        };
+        if let Some(ptr) = FreeBlocks::lock().take_or_release(rounded.size()) {
+            // SAFETY: the block holds at least layout.size() bytes and now belongs to the caller
+            unsafe { std::ptr::write_bytes(ptr, 0, layout.size()) };
+            return ptr;
+        }
+        advise(System.alloc_zeroed(rounded), rounded.size())
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
+        match recycled_layout(layout) {
+            // SAFETY: a block of this size class was allocated with `rounded` (alloc / alloc_zeroed / realloc)
+            Some(rounded) => unsafe { FreeBlocks::lock().keep(ptr, rounded.size()) },
+            None => System.dealloc(ptr, layout),
+        }
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        advise(System.realloc(ptr, layout, new_size), new_size)
+        // SAFETY: the caller guarantees new_size is a valid size for layout's alignment
+        let new_layout = unsafe { Layout::from_size_align_unchecked(new_size, layout.align()) };
+        if recycled_layout(layout).is_none() && recycled_layout(new_layout).is_none() {
+            return advise(System.realloc(ptr, layout, new_size), new_size);
+        }
+        // either side is a recycled size class: move the contents between blocks of the right classes
+        // SAFETY: the new block is at least new_size bytes; the old one is valid for layout.size() bytes
+        unsafe {
+            let new = self.alloc(new_layout);
+            if !new.is_null() {
+                std::ptr::copy_nonoverlapping(ptr, new, layout.size().min(new_size));
+                self.dealloc(ptr, layout);
+            }
+            new
+        }
     }
 }
 
@@ -70,8 +188,65 @@ mod tests {
         None
     }
 
+    /// The free list is one per process: the tests that go through it take turns.
+    static SERIAL: Mutex<()> = Mutex::new(());
+
+    #[test]
+    fn freed_large_blocks_come_back_zeroed_when_asked_and_misses_release_them() {
+        let _turn = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+        let size = 10 << 20;
+        let layout = Layout::from_size_align(size, 64).unwrap();
+        // SAFETY: plain allocations, each used within its size and freed with its layout
+        unsafe {
+            // start from an empty list (a size no block has releases them all)
+            assert!(FreeBlocks::lock().take_or_release(usize::MAX).is_none());
+            let p = HugePageAlloc.alloc(layout);
+            assert!(!p.is_null());
+            std::ptr::write_bytes(p, 7, size);
+            HugePageAlloc.dealloc(p, layout);
+            assert_eq!(FreeBlocks::lock().bytes, size, "the freed block is kept");
+            let q = HugePageAlloc.alloc(layout);
+            assert_eq!(q, p, "an allocation of the same rounded size takes the freed block back");
+            assert_eq!(*q.add(size - 1), 7, "alloc leaves the recycled contents (the caller writes them)");
+            HugePageAlloc.dealloc(q, layout);
+            let z = HugePageAlloc.alloc_zeroed(Layout::from_size_align(size - 4096, 4096).unwrap());
+            assert_eq!(z, p, "the same rounded size at a larger alignment is served by the same block");
+            assert!((0..size - 4096).step_by(4093).all(|i| *z.add(i) == 0), "alloc_zeroed zeroes a recycled block");
+            HugePageAlloc.dealloc(z, Layout::from_size_align(size - 4096, 4096).unwrap());
+            // a miss hands cached blocks back to the system first, so the fresh block does not add to the resident set
+            let bigger = Layout::from_size_align(size + (4 << 20), 64).unwrap();
+            let b = HugePageAlloc.alloc(bigger);
+            assert!(!b.is_null());
+            assert_eq!(FreeBlocks::lock().bytes, 0, "a miss released the cached block");
+            // growing and shrinking across the size classes keeps the contents
+            let small = Layout::from_size_align(1 << 20, 64).unwrap();
+            let s = HugePageAlloc.alloc(small);
+            for i in 0..(1 << 20) {
+                *s.add(i) = (i % 251) as u8;
+            }
+            let grown = HugePageAlloc.realloc(s, small, size);
+            assert!((0..1 << 20).all(|i| *grown.add(i) == (i % 251) as u8), "realloc into a recycled class");
+            let shrunk = HugePageAlloc.realloc(grown, layout, 1 << 19);
+            assert!((0..1 << 19).all(|i| *shrunk.add(i) == (i % 251) as u8), "realloc out of a recycled class");
+            HugePageAlloc.dealloc(shrunk, Layout::from_size_align(1 << 19, 64).unwrap());
+            HugePageAlloc.dealloc(b, bigger);
+            // the list stays within its byte bound (blocks never touched: only address space)
+            let huge = Layout::from_size_align(400 << 20, 64).unwrap();
+            let blocks: Vec<*mut u8> = (0..4).map(|_| HugePageAlloc.alloc(huge)).collect();
+            for &blk in &blocks {
+                HugePageAlloc.dealloc(blk, huge);
+                assert!(FreeBlocks::lock().bytes <= CACHE_BYTES);
+            }
+            let over = Layout::from_size_align(CACHE_BYTES + (2 << 20), 64).unwrap();
+            let o = HugePageAlloc.alloc(over);
+            HugePageAlloc.dealloc(o, over);
+            assert!(FreeBlocks::lock().bytes <= CACHE_BYTES, "a block over the bound goes straight back");
+        }
+    }
+
     #[test]
     fn large_blocks_are_backed_by_huge_pages() {
+        let _turn = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
         let mode = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled").unwrap_or_default();
         if mode.contains("[never]") || mode.is_empty() {
             eprintln!("transparent huge pages are off on this machine ({mode:?}): nothing to check");

@@ -158,13 +158,11 @@ impl<const M: usize> Tiling<M> {
             let block = Block { g: *g, th, tw, ld, m_stride, r0, rows: rows_per_block.min(n * th - r0) };
             let len = block.rows * tw;
             // transformed inputs, [c][a²][ld]: channel ci's rows side by side
-            v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| {
-                if has_avx2() {
-                    // SAFETY: the CPU has AVX2
-                    unsafe { self.transform_channel_avx2(&block, x, ci, vc) }
-                } else {
-                    self.transform_channel(&block, x, ci, vc)
-                }
+            v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| match simd() {
+                // SAFETY: the CPU has the instructions `simd` found
+                Simd::Avx512 => unsafe { self.transform_channel_avx512(&block, x, ci, vc) },
+                Simd::Avx2 => unsafe { self.transform_channel_avx2(&block, x, ci, vc) },
+                Simd::Plain => self.transform_channel(&block, x, ci, vc),
             });
             // a² products M_ξ [co, len] = U_ξ [co, c] · V_ξ [c, len], one per task
             prods.par_chunks_mut(m_stride).enumerate().for_each(|(xi, mx)| {
@@ -185,11 +183,11 @@ impl<const M: usize> Tiling<M> {
             y[first * co * h * w..(last + 1) * co * h * w].par_chunks_mut(h * w).enumerate().for_each(|(j, out)| {
                 let (i, o) = (first + j / co, j % co);
                 let b = bias.map_or(zero::<T>(), |b| b[o]);
-                if has_avx2() {
-                    // SAFETY: the CPU has AVX2
-                    unsafe { self.finish_plane_avx2(&block, &prods, (i, o), b, relu, out) }
-                } else {
-                    self.finish_plane(&block, &prods, (i, o), b, relu, out)
+                match simd() {
+                    // SAFETY: the CPU has the instructions `simd` found
+                    Simd::Avx512 => unsafe { self.finish_plane_avx512(&block, &prods, (i, o), b, relu, out) },
+                    Simd::Avx2 => unsafe { self.finish_plane_avx2(&block, &prods, (i, o), b, relu, out) },
+                    Simd::Plain => self.finish_plane(&block, &prods, (i, o), b, relu, out),
                 }
             });
         }
@@ -230,6 +228,16 @@ impl<const M: usize> Tiling<M> {
     #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
     unsafe fn transform_channel_avx2<T: WithDType>(&self, blk: &Block, x: &[T], ci: usize, vc: &mut [T]) {
         self.transform_channel(blk, x, ci, vc)
+    }
+
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+    unsafe fn transform_channel_avx512<T: WithDType>(&self, blk: &Block, x: &[T], ci: usize, vc: &mut [T]) {
+        self.transform_channel(blk, x, ci, vc)
+    }
+
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+    unsafe fn finish_plane_avx512<T: WithDType>(&self, blk: &Block, prods: &[T], at: (usize, usize), b: T, relu: bool, out: &mut [T]) {
+        self.finish_plane(blk, prods, at, b, relu, out)
     }
 
     #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
@@ -296,16 +304,32 @@ struct Block {
     rows: usize,
 }
 
-/// Whether the CPU has AVX2, looked up once. The transforms are plain loops that the compiler widens in the
-/// `_avx2` copies; additions and multiplications are never contracted, so both copies give the same bits.
-fn has_avx2() -> bool {
+/// The widest vector instructions the CPU has for the transforms, looked up once. The transforms are plain
+/// loops that the compiler widens in the `_avx2` / `_avx512` copies (rows of 8-112 tiles: 512-bit registers take
+/// half the instructions); additions and multiplications are never contracted, so every copy gives the same bits.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Simd {
+    Avx512,
+    Avx2,
+    Plain,
+}
+
+fn simd() -> Simd {
     #[cfg(target_arch = "x86_64")]
     {
-        static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *AVX2.get_or_init(|| is_x86_feature_detected!("avx2"))
+        static LEVEL: std::sync::OnceLock<Simd> = std::sync::OnceLock::new();
+        *LEVEL.get_or_init(|| {
+            if is_x86_feature_detected!("avx512f") {
+                Simd::Avx512
+            } else if is_x86_feature_detected!("avx2") {
+                Simd::Avx2
+            } else {
+                Simd::Plain
+            }
+        })
     }
     #[cfg(not(target_arch = "x86_64"))]
-    false
+    Simd::Plain
 }
 
 #[cfg(test)]
@@ -384,25 +408,41 @@ mod tests {
     }
 
     #[test]
-    fn the_avx2_transforms_give_the_same_bits_as_the_plain_ones() {
-        if !has_avx2() {
+    fn the_vectorised_transforms_give_the_same_bits_as_the_plain_ones() {
+        #[cfg(target_arch = "x86_64")]
+        let levels = [(is_x86_feature_detected!("avx2"), Simd::Avx2), (is_x86_feature_detected!("avx512f"), Simd::Avx512)];
+        #[cfg(not(target_arch = "x86_64"))]
+        let levels: [(bool, Simd); 0] = [];
+        let have: Vec<Simd> = levels.iter().filter(|(has, _)| *has).map(|&(_, level)| level).collect();
+        if have.is_empty() {
             eprintln!("no AVX2 on this CPU: only the plain transforms exist here, nothing to compare");
             return;
         }
-        let g = Conv3x3 { n: 2, c: 3, h: 9, w: 13, co: 2 };
-        let (th, tw) = (5, 7);
+        // a row of 37 tiles: full 16- and 8-wide vectors plus a tail
+        let g = Conv3x3 { n: 2, c: 3, h: 9, w: 73, co: 2 };
+        let (th, tw) = (5, 37);
         let blk = Block { g, th, tw, ld: 2 * th * tw + 16, m_stride: 2 * (2 * th * tw + 16) + 16, r0: 0, rows: 2 * th };
-        let x: Vec<f32> = values(2 * 3 * 9 * 13, 6).iter().map(|&v| v as f32).collect();
-        let (mut plain, mut avx2) = (vec![0f32; 16 * blk.ld], vec![0f32; 16 * blk.ld]);
-        F2.transform_channel(&blk, &x, 1, &mut plain);
-        // SAFETY: checked above
-        unsafe { F2.transform_channel_avx2(&blk, &x, 1, &mut avx2) };
-        assert!(plain.iter().zip(&avx2).all(|(a, b)| a.to_bits() == b.to_bits()), "input transforms differ");
+        let x: Vec<f32> = values(2 * 3 * 9 * 73, 6).iter().map(|&v| v as f32).collect();
         let prods: Vec<f32> = values(16 * blk.m_stride, 7).iter().map(|&v| v as f32).collect();
-        let (mut plain, mut avx2) = (vec![0f32; 9 * 13], vec![0f32; 9 * 13]);
-        F2.finish_plane(&blk, &prods, (1, 1), 0.25, true, &mut plain);
-        // SAFETY: checked above
-        unsafe { F2.finish_plane_avx2(&blk, &prods, (1, 1), 0.25, true, &mut avx2) };
-        assert!(plain.iter().zip(&avx2).all(|(a, b)| a.to_bits() == b.to_bits()), "output transforms differ");
+        let mut plain = vec![0f32; 16 * blk.ld];
+        F2.transform_channel(&blk, &x, 1, &mut plain);
+        let mut plain_out = vec![0f32; 9 * 73];
+        F2.finish_plane(&blk, &prods, (1, 1), 0.25, true, &mut plain_out);
+        for level in have {
+            let (mut wide, mut wide_out) = (vec![0f32; 16 * blk.ld], vec![0f32; 9 * 73]);
+            // SAFETY: the CPU has the level's instructions (checked above)
+            unsafe {
+                match level {
+                    Simd::Avx512 => F2.transform_channel_avx512(&blk, &x, 1, &mut wide),
+                    _ => F2.transform_channel_avx2(&blk, &x, 1, &mut wide),
+                }
+                match level {
+                    Simd::Avx512 => F2.finish_plane_avx512(&blk, &prods, (1, 1), 0.25, true, &mut wide_out),
+                    _ => F2.finish_plane_avx2(&blk, &prods, (1, 1), 0.25, true, &mut wide_out),
+                }
+            }
+            assert!(plain.iter().zip(&wide).all(|(a, b)| a.to_bits() == b.to_bits()), "{level:?} input transforms differ");
+            assert!(plain_out.iter().zip(&wide_out).all(|(a, b)| a.to_bits() == b.to_bits()), "{level:?} output transforms differ");
+        }
     }
 }

@@ -63,8 +63,8 @@ impl FreeBlocks {
         while released < size && self.len > 0 {
             let (old, old_size) = self.remove(0);
             released += old_size;
-            // SAFETY: every kept block was allocated by `System` with this layout and has no owner
-            unsafe { System.dealloc(old as *mut u8, Layout::from_size_align_unchecked(old_size, CACHE_ALIGN)) };
+            // SAFETY: every kept block came from `map` with its size and has no owner
+            unsafe { unmap(old as *mut u8, old_size) };
         }
         None
     }
@@ -80,17 +80,17 @@ impl FreeBlocks {
     /// Keeps `(ptr, size)`, handing the oldest blocks back to the system while the list is over its bounds.
     ///
     /// # Safety
-    /// `ptr` was allocated by `System` with `Layout(size, CACHE_ALIGN)` and is no longer used by anyone.
+    /// `ptr` came from `map(size)` and is no longer used by anyone.
     unsafe fn keep(&mut self, ptr: *mut u8, size: usize) {
         if size > CACHE_BYTES {
             // SAFETY: as the caller promises
-            unsafe { System.dealloc(ptr, Layout::from_size_align_unchecked(size, CACHE_ALIGN)) };
+            unsafe { unmap(ptr, size) };
             return;
         }
         while self.len == CACHE_SLOTS || self.bytes + size > CACHE_BYTES {
             let (old, old_size) = self.remove(0);
             // SAFETY: every kept block satisfies this function's contract
-            unsafe { System.dealloc(old as *mut u8, Layout::from_size_align_unchecked(old_size, CACHE_ALIGN)) };
+            unsafe { unmap(old as *mut u8, old_size) };
         }
         self.blocks[self.len] = (ptr as usize, size);
         self.len += 1;
@@ -98,9 +98,9 @@ impl FreeBlocks {
     }
 }
 
-// SAFETY: requests below CACHE_FROM are forwarded to `System` unchanged; larger ones are served by blocks that
-// `System` allocated with a size and alignment at least the request's, each handed to one owner at a time (the
-// list is behind a lock), and returned to the list or to `System` with the layout it was allocated with. The
+// SAFETY: requests below CACHE_FROM are forwarded to `System` unchanged; larger ones are served by page-aligned
+// mappings of at least the request's size, each handed to one owner at a time (the list is behind a lock), and
+// returned to the list or unmapped with the size they were mapped with. The
 // advice only changes how the kernel backs the pages of a block the caller owns.
 unsafe impl GlobalAlloc for HugePageAlloc {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
@@ -110,7 +110,7 @@ unsafe impl GlobalAlloc for HugePageAlloc {
         if let Some(ptr) = FreeBlocks::lock().take_or_release(rounded.size()) {
             return ptr;
         }
-        advise(System.alloc(rounded), rounded.size())
+        advise(map(rounded.size()), rounded.size())
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
@@ -122,7 +122,8 @@ unsafe impl GlobalAlloc for HugePageAlloc {
             unsafe { std::ptr::write_bytes(ptr, 0, layout.size()) };
             return ptr;
         }
-        advise(System.alloc_zeroed(rounded), rounded.size())
+        // a fresh mapping is zero
+        advise(map(rounded.size()), rounded.size())
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
@@ -150,6 +151,56 @@ unsafe impl GlobalAlloc for HugePageAlloc {
             new
         }
     }
+}
+
+/// A fresh private anonymous mapping of `size` bytes (page-aligned, zero), or null. Recycled blocks bypass the
+/// system allocator: what the list releases goes back to the kernel at once, instead of staying in malloc's free
+/// bins (with those, the 6-view training step peaked 1.5 GiB higher).
+fn map(size: usize) -> *mut u8 {
+    #[cfg(target_os = "linux")]
+    {
+        // map a huge page more and trim both ends, so that the block starts on a huge-page boundary and every one
+        // of its pages can be a huge page
+        let len = size + HUGE_PAGE;
+        // SAFETY: a new anonymous mapping aliases nothing
+        let raw = unsafe {
+            libc::mmap(std::ptr::null_mut(), len, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_PRIVATE | libc::MAP_ANONYMOUS, -1, 0)
+        };
+        if raw == libc::MAP_FAILED {
+            return std::ptr::null_mut();
+        }
+        let (raw, start) = (raw as usize, (raw as usize).next_multiple_of(HUGE_PAGE));
+        // SAFETY: both pieces lie inside the mapping just made and outside the block handed out
+        unsafe {
+            if start > raw {
+                libc::munmap(raw as *mut libc::c_void, start - raw);
+            }
+            if raw + len > start + size {
+                libc::munmap((start + size) as *mut libc::c_void, raw + len - start - size);
+            }
+        }
+        start as *mut u8
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        // unreachable: `recycled_layout` recycles nothing off Linux
+        let _ = size;
+        std::ptr::null_mut()
+    }
+}
+
+/// Hands a block from [`map`] back to the kernel.
+///
+/// # Safety
+/// `ptr` came from `map(size)` and nobody uses it any more.
+unsafe fn unmap(ptr: *mut u8, size: usize) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: as the caller promises; failure (impossible for a whole mapping) would only leak it
+    unsafe {
+        libc::munmap(ptr as *mut libc::c_void, size);
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (ptr, size);
 }
 
 /// Asks the kernel to back the whole huge pages inside `[ptr, ptr + size)` with huge pages; returns `ptr`.

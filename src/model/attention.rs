@@ -2,7 +2,7 @@
 //!
 //! Queries are processed in chunks, so a global block over many views never holds its full score matrix:
 //! memory grows linearly with the number of views. On the CPU (f32, no gradient) pairs of (batch, head) run in
-//! parallel, each on one thread: through the blocked kernel of `attention_avx2` where the CPU has AVX2 + FMA,
+//! parallel, each on one thread: through the blocked kernel of `attention_kernel` where the CPU has AVX-512F or AVX2 + FMA,
 //! else as single-threaded gemm calls with the softmax done in place. candle's batched matmul parallelises inside
 //! each small product instead, which left local attention (96 products of 257x64x257 for DA3-LARGE at 6 views) far
 //! below the gemm's throughput.
@@ -13,7 +13,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::attention_avx2;
+use super::attention_kernel::{self, Tiling};
 use super::custom_grad::with_backward3;
 use super::dispatch::{cpu_kernels, enter_cpu_kernel};
 use super::blas::{gemm_bf16_into, gemm_into, to_bf16, Threads};
@@ -40,7 +40,7 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Resul
 fn untracked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     if cpu_kernels(q.device()) && q.dtype() == candle_core::DType::F32 {
         let bf16 = crate::model::ops::bf16_product(&[q, k, v]);
-        q.apply_op3_no_bwd(k, v, &CpuAttention { bf16, kernel: !bf16 && kernel_for(q.dim(3)?) })
+        q.apply_op3_no_bwd(k, v, &CpuAttention { bf16, kernel: if bf16 { None } else { kernel_for(q.dim(3)?) } })
     } else {
         chunked_attention(q, k, v)
     }
@@ -102,19 +102,23 @@ fn chunked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// Whether f32 heads of `head_dim` channels take the AVX2 kernel: where the CPU runs it, unless
-/// `NODRIFT3R_ATTENTION=gemm` keeps the products on `gemm` (for comparisons).
-fn kernel_for(head_dim: usize) -> bool {
-    static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let gemm_forced = *FORCED.get_or_init(|| std::env::var("NODRIFT3R_ATTENTION").is_ok_and(|v| v == "gemm"));
-    attention_avx2::available(head_dim) && !gemm_forced
+/// The kernel's tiling that f32 heads of `head_dim` channels take: the widest the CPU runs, unless
+/// `NODRIFT3R_ATTENTION=gemm` keeps the products on `gemm` or `=avx2` asks for the 256-bit tiles (for comparisons).
+fn kernel_for(head_dim: usize) -> Option<Tiling> {
+    static FORCED: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
+    match FORCED.get_or_init(|| std::env::var("NODRIFT3R_ATTENTION").ok()).as_deref() {
+        Some("gemm") => None,
+        Some("avx2") => Some(Tiling::Avx2).filter(|t| t.runs(head_dim)),
+        _ => Tiling::best(head_dim),
+    }
 }
 
 /// Pair-parallel attention on the CPU; `bf16`: both products with bf16 operands (f32 scores and softmax);
-/// `kernel`: f32 through the blocked AVX2 kernel (`attention_avx2`, which the caller checked), else through `gemm`.
+/// `kernel`: f32 through the blocked kernel on these tiles (`attention_kernel`, which the caller checked the CPU
+/// runs), else through `gemm`.
 struct CpuAttention {
     bf16: bool,
-    kernel: bool,
+    kernel: Option<Tiling>,
 }
 
 impl CustomOp3 for CpuAttention {
@@ -139,10 +143,10 @@ impl CustomOp3 for CpuAttention {
         let nk = lk.shape().dims()[2];
         let scale = 1.0 / (d as f32).sqrt();
         let mut out = vec![0f32; b * h * n * d];
-        if self.kernel {
-            out.par_chunks_mut(n * d).enumerate().for_each_init(attention_avx2::Scratch::default, |scratch, (pair, out_pair)| {
+        if let Some(tiling) = self.kernel {
+            out.par_chunks_mut(n * d).enumerate().for_each_init(attention_kernel::Scratch::default, |scratch, (pair, out_pair)| {
                 let (qo, ko) = (pair * n * d, pair * nk * d);
-                attention_avx2::attend(&q[qo..qo + n * d], &k[ko..ko + nk * d], &v[ko..ko + nk * d], (n, nk, d), scale, out_pair, scratch);
+                attention_kernel::attend(tiling, &q[qo..qo + n * d], &k[ko..ko + nk * d], &v[ko..ko + nk * d], (n, nk, d), scale, out_pair, scratch);
             });
             return Ok((CpuStorage::F32(out), Shape::from((b, h, n, d))));
         }
@@ -231,16 +235,26 @@ mod tests {
             let k = Tensor::randn(0f32, 1.0, (b, h, nk, d), &dev).unwrap();
             let v = Tensor::randn(0f32, 1.0, (b, h, nk, d), &dev).unwrap();
             let slow = chunked_attention(&q, &k, &v).unwrap();
-            let mut paths = vec![("gemm", false)];
-            if attention_avx2::available(d) {
-                paths.push(("avx2 kernel", true));
-            } else {
-                eprintln!("{b}x{h}x{n}x{nk}x{d}: no AVX2 kernel for this CPU or head size, gemm path only");
+            let mut paths = vec![("gemm", None)];
+            for tiling in [Tiling::Avx512, Tiling::Avx2] {
+                if tiling.runs(d) {
+                    paths.push((if tiling == Tiling::Avx512 { "avx512 kernel" } else { "avx2 kernel" }, Some(tiling)));
+                } else {
+                    eprintln!("{b}x{h}x{n}x{nk}x{d}: no {tiling:?} kernel for this CPU or head size");
+                }
             }
+            let mut kernel_outputs = Vec::new();
             for (name, kernel) in paths {
                 let fast = q.apply_op3_no_bwd(&k, &v, &CpuAttention { bf16: false, kernel }).unwrap();
                 let diff = max_difference(&fast, &slow);
                 assert!(diff < 1e-5, "{name}: max difference {diff} for {b}x{h}x{n}x{nk}x{d}");
+                if kernel.is_some() {
+                    kernel_outputs.push(fast.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                }
+            }
+            // both tilings sum in the same order: the same bits
+            if let [wide, narrow] = &kernel_outputs[..] {
+                assert!(wide.iter().zip(narrow).all(|(a, b)| a.to_bits() == b.to_bits()), "the tilings differ for {b}x{h}x{n}x{nk}x{d}");
             }
             // the public entry picks one of them
             let diff = max_difference(&scaled_dot_product_attention(&q, &k, &v).unwrap(), &slow);
@@ -251,10 +265,13 @@ mod tests {
     #[test]
     fn cpu_attention_kernel_runs_on_avx2_machines() {
         // on x86-64 machines with AVX2 + FMA (every CI and development machine so far) the kernel must be the one
-        // taken for DA3's 64-channel heads; elsewhere say so
+        // taken for DA3's 64-channel heads, on 512-bit tiles where the CPU has AVX-512F; elsewhere say so
         #[cfg(target_arch = "x86_64")]
         if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            assert!(attention_avx2::available(64) && !attention_avx2::available(40));
+            let widest = if is_x86_feature_detected!("avx512f") { Tiling::Avx512 } else { Tiling::Avx2 };
+            assert_eq!(Tiling::best(64), Some(widest));
+            assert_eq!(Tiling::best(48), Some(Tiling::Avx2), "48 channels are not whole 32-column tiles");
+            assert_eq!(Tiling::best(40), None);
             return;
         }
         eprintln!("this CPU has no AVX2 + FMA: the CPU attention runs on gemm");

@@ -2,7 +2,7 @@
 //! camera decoder and encoder, Gaussian adapter.
 
 pub mod attention;
-mod attention_avx2;
+mod attention_kernel;
 pub mod backbone;
 pub mod blas;
 pub mod block;

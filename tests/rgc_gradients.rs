@@ -324,7 +324,10 @@ fn a_training_step_dispatches_the_paths_its_mode_says() {
     if generic_mode() {
         assert!(cpu.is_empty(), "CPU kernels ran in generic ops mode: {cpu:?}");
     } else {
-        for op in ["conv2d", "conv2d-relu", "cpu-attention", "parallel-gelu-erf", "lpips-max-pool2d", "lpips-normalize-channels"] {
+        for op in [
+            "conv2d", "conv2d-relu", "cpu-attention", "cpu-attention-backward", "parallel-gelu-erf", "parallel-gelu-erf-backward",
+            "fused-layer-norm", "fused-layer-norm-backward", "lpips-max-pool2d", "lpips-normalize-channels",
+        ] {
             assert!(cpu.get(op).is_some_and(|&n| n > 0), "CPU kernel {op} not counted: {cpu:?}");
         }
     }

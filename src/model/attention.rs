@@ -52,9 +52,17 @@ fn query_chunk(b: usize, h: usize, n: usize, nk: usize) -> usize {
 }
 
 /// The backward of attention, recomputing softmax(q kᵀ/√d) per query chunk (flash-attention's trade: one more
-/// q·kᵀ product instead of keeping every score). Candle ops only: it runs on every device.
+/// q·kᵀ product instead of keeping every score): a CPU kernel for f32 on the CPU, candle ops everywhere else.
 fn recomputed_backward(q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-    let (q, k, v, grad) = (q.detach(), k.detach(), v.detach(), grad.detach());
+    let (q, k, v, grad) = (q.detach(), k.detach(), v.detach(), grad.contiguous()?.detach());
+    if cpu_kernels(q.device()) && q.dtype() == candle_core::DType::F32 {
+        return cpu_attention_backward(&q, &k, &v, &grad);
+    }
+    composed_backward(&q, &k, &v, &grad)
+}
+
+/// [`recomputed_backward`] as candle ops, for every device and dtype.
+fn composed_backward(q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
     let (b, h, n, d) = q.dims4()?;
     let nk = k.dim(2)?;
     let scale = 1.0 / (d as f64).sqrt();
@@ -78,6 +86,70 @@ fn recomputed_backward(q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Res
     }
     let dq = if dq.len() == 1 { dq.pop().unwrap() } else { Tensor::cat(&dq, 2)? };
     Ok((Some(dq), Some(dk), Some(dv)))
+}
+
+/// Score elements per query chunk of one (batch, head) pair in the CPU backward: two [rows, keys] blocks (P and
+/// dP) of 1 MiB each stay in L2.
+const BACKWARD_CHUNK_ELEMS: usize = 256 * 1024;
+
+/// The recomputing backward on the CPU (f32): (batch, head) pairs in parallel, each on one thread, with the six
+/// products of a query chunk as single-threaded gemm calls into per-worker buffers and the softmax's backward done
+/// in place. The candle composition above (its twin on every other device) ran each batched product as many small
+/// parallel gemms and every elementwise step as a pass of its own. The same sums: dV += Pᵀ dO, dP = dO Vᵀ,
+/// dS = P ∘ (dP - rowsum(P ∘ dP)) (rowsum(P ∘ dP) = rowsum(dO ∘ O), without recomputing O), dQ = dS K / √d,
+/// dK += dSᵀ Q / √d.
+fn cpu_attention_backward(q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    use rayon::prelude::*;
+    enter_cpu_kernel("cpu-attention-backward")?;
+    let (b, h, n, d) = q.dims4()?;
+    let nk = k.dim(2)?;
+    let scale = 1.0 / (d as f32).sqrt();
+    let host = |t: &Tensor| -> Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
+    let (q, k, v, g) = (host(q)?, host(k)?, host(v)?, host(grad)?);
+    let (mut dq, mut dk, mut dv) = (vec![0f32; b * h * n * d], vec![0f32; b * h * nk * d], vec![0f32; b * h * nk * d]);
+    let chunk = (BACKWARD_CHUNK_ELEMS / nk.max(1)).clamp(1, n.max(1));
+    dq.par_chunks_mut(n * d)
+        .zip(dk.par_chunks_mut(nk * d).zip(dv.par_chunks_mut(nk * d)))
+        .enumerate()
+        .for_each_init(
+            || (vec![0f32; chunk * nk], vec![0f32; chunk * nk]),
+            |(p, dp), (pair, (dq, (dk, dv)))| {
+                let (q, go) = (&q[pair * n * d..(pair + 1) * n * d], &g[pair * n * d..(pair + 1) * n * d]);
+                let (k, v) = (&k[pair * nk * d..(pair + 1) * nk * d], &v[pair * nk * d..(pair + 1) * nk * d]);
+                for start in (0..n).step_by(chunk) {
+                    let len = chunk.min(n - start);
+                    let (qc, goc, dqc) = (&q[start * d..(start + len) * d], &go[start * d..(start + len) * d], &mut dq[start * d..(start + len) * d]);
+                    let (p, dp) = (&mut p[..len * nk], &mut dp[..len * nk]);
+                    // SAFETY (all products): every pointer covers the matrix its (column, row) strides describe:
+                    // qc, goc, dqc [len, d], k, v, dk, dv [nk, d], p, dp [len, nk]; transposes are strided views.
+                    unsafe {
+                        // P = softmax(Q Kᵀ / √d)
+                        gemm_into((len, nk, d), p.as_mut_ptr(), nk, (false, scale), qc.as_ptr(), (1, d), k.as_ptr(), (d, 1), Threads::One);
+                        p.chunks_exact_mut(nk).for_each(|row| softmax_row(row, 1.0));
+                        // dV += Pᵀ dO
+                        gemm_into((nk, d, len), dv.as_mut_ptr(), d, (start > 0, 1.0), p.as_ptr(), (nk, 1), goc.as_ptr(), (1, d), Threads::One);
+                        // dP = dO Vᵀ
+                        gemm_into((len, nk, d), dp.as_mut_ptr(), nk, (false, 1.0), goc.as_ptr(), (1, d), v.as_ptr(), (d, 1), Threads::One);
+                    }
+                    // dS / √d = P ∘ (dP - rowsum(P ∘ dP)) / √d, in place of dP (the row sum in f64)
+                    for (ds, p) in dp.chunks_exact_mut(nk).zip(p.chunks_exact(nk)) {
+                        let row: f64 = ds.iter().zip(p).map(|(&a, &b)| a as f64 * b as f64).sum();
+                        let row = row as f32;
+                        for (x, &pv) in ds.iter_mut().zip(p) {
+                            *x = pv * (*x - row) * scale;
+                        }
+                    }
+                    unsafe {
+                        // dQ = dS K / √d; dK += dSᵀ Q / √d
+                        gemm_into((len, d, nk), dqc.as_mut_ptr(), d, (false, 1.0), dp.as_ptr(), (1, nk), k.as_ptr(), (1, d), Threads::One);
+                        gemm_into((nk, d, len), dk.as_mut_ptr(), d, (start > 0, 1.0), dp.as_ptr(), (nk, 1), qc.as_ptr(), (1, d), Threads::One);
+                    }
+                }
+            },
+        );
+    let dev = grad.device();
+    let tensor = |data: Vec<f32>, rows: usize| Tensor::from_vec(data, (b, h, rows, d), dev);
+    Ok((Some(tensor(dq, n)?), Some(tensor(dk, nk)?), Some(tensor(dv, nk)?)))
 }
 
 /// Differentiable reference formulation, chunked over queries.
@@ -259,6 +331,24 @@ mod tests {
             // the public entry picks one of them
             let diff = max_difference(&scaled_dot_product_attention(&q, &k, &v).unwrap(), &slow);
             assert!(diff < 1e-5, "max difference {diff} for {b}x{h}x{n}x{nk}x{d}");
+        }
+    }
+
+    #[test]
+    fn cpu_attention_backward_matches_the_composed_one() {
+        let dev = Device::Cpu;
+        // one chunk, several chunks with a ragged last one (nk = 2000 -> 131 rows a chunk), a single query
+        for (b, h, n, nk, d) in [(2, 3, 37, 41, 16), (1, 2, 300, 2000, 64), (1, 1, 1, 5, 8)] {
+            let t = |rows: usize| Tensor::randn(0f32, 1.0, (b, h, rows, d), &dev).unwrap();
+            let (q, k, v, g) = (t(n), t(nk), t(nk), t(n));
+            let fast = cpu_attention_backward(&q, &k, &v, &g).unwrap();
+            let slow = composed_backward(&q, &k, &v, &g).unwrap();
+            for (name, a, b) in [("dq", fast.0, slow.0), ("dk", fast.1, slow.1), ("dv", fast.2, slow.2)] {
+                let (a, b) = (a.unwrap(), b.unwrap());
+                let scale = b.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                let diff = max_difference(&a, &b);
+                assert!(diff <= 2e-5 * scale.max(1.0), "{name}: max difference {diff} (largest {scale}) for {b:?}");
+            }
         }
     }
 

@@ -29,8 +29,9 @@ const FRAC_1_SQRT_2_LO: f32 = (std::f64::consts::FRAC_1_SQRT_2 - FRAC_1_SQRT_2_H
 /// Beyond this |x| (a = 9.9, inside the fit) the tail is below f32's subnormals: x Φ(x) is x (x > 0) or 0 (x < 0).
 const X_MAX: f32 = 14.0;
 
+/// The clamped argument, `Φ(-|x|)` and `e^{-x²/2}`, shared by the GELU and its derivative.
 #[inline(always)]
-fn gelu_f32(x: f32) -> f32 {
+fn gaussian_tail(x: f32) -> (f32, f32, f32) {
     let xc = if x < -X_MAX { -X_MAX } else if x > X_MAX { X_MAX } else { x }; // NaN stays NaN
     // a = |x|/√2 to within half an ulp: 1/√2 as the sum of two f32 (its f32 rounding alone biased the tail by ~0.2 ulp)
     let a = xc.abs().mul_add(FRAC_1_SQRT_2_HI, xc.abs() * FRAC_1_SQRT_2_LO);
@@ -46,11 +47,40 @@ fn gelu_f32(x: f32) -> f32 {
     // e^{-a²} = e^{-hi/2} e^{-lo/2} with x² = hi + lo exactly; |lo/2| < 2^-24 hi/2, so e^{-lo/2} = 1 - lo/2
     let hi = xc * xc;
     let lo = xc.mul_add(xc, -hi);
-    let ex = exp_f32(-0.5 * hi) * scaled;
-    let half_tail = 0.5 * (-0.5 * lo).mul_add(ex, ex); // Φ(-|x|)
+    let ex = exp_f32(-0.5 * hi);
+    let gauss = (-0.5 * lo).mul_add(ex, ex); // e^{-x²/2}
+    (xc, 0.5 * gauss * scaled, gauss) // Φ(-|x|)
+}
+
+#[inline(always)]
+fn gelu_f32(x: f32) -> f32 {
+    let (xc, half_tail, _) = gaussian_tail(x);
     // x ≥ 0: x - x Φ(-x); x < 0: x Φ(x); one rounding each
     // (the clamped x multiplies the tail, so that ±∞ give ∞ and -0 rather than ∞ · 0)
     if x >= 0.0 { (-xc).mul_add(half_tail, x) } else { xc * half_tail }
+}
+
+/// 1/√(2π)
+const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
+
+/// d/dx [x Φ(x)] = Φ(x) + x φ(x), φ(x) = e^{-x²/2}/√(2π); the same tail, so no cancellation for negative x.
+#[inline(always)]
+fn gelu_grad_f32(x: f32) -> f32 {
+    let (xc, half_tail, gauss) = gaussian_tail(x);
+    let x_pdf = xc * (gauss * FRAC_1_SQRT_2PI);
+    if x >= 0.0 { (1.0 - half_tail) + x_pdf } else { half_tail + x_pdf }
+}
+
+#[inline(always)]
+fn gelu_grad_body(out: &mut [f32], src: &[f32], grad: &[f32]) {
+    for ((o, &x), &g) in out.iter_mut().zip(src).zip(grad) {
+        *o = g * gelu_grad_f32(x);
+    }
+}
+
+widest_vector_unit! {
+    /// `out[i] = grad[i] · gelu'(src[i])` (equal lengths): the GELU's backward.
+    pub fn gelu_backward_into(out: &mut [f32], src: &[f32], grad: &[f32]) => gelu_grad_body
 }
 
 #[inline(always)]
@@ -122,7 +152,34 @@ mod tests {
             assert!(mean.abs() < 0.3, "x in [{}, {}): mean error {mean:.3} ulp", i as i32 - 16, i as i32 - 15);
         }
         assert_eq!(gelu_f32(f32::INFINITY), f32::INFINITY);
+        assert_eq!(gelu_grad_f32(f32::INFINITY), 1.0);
+        assert_eq!(gelu_grad_f32(f32::NEG_INFINITY), 0.0);
         assert_eq!(gelu_f32(f32::NEG_INFINITY), 0.0);
         assert!(gelu_f32(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn gelu_gradient_is_within_a_few_ulp_and_the_vector_path_matches() {
+        // Φ(x) + x φ(x) in f64, from libm's double erfc, and the size of its two terms
+        let want = |x: f32| {
+            let x = x as f64;
+            let cdf = 0.5 * candle_core::cpu::erf::erfc_f64(-x * std::f64::consts::FRAC_1_SQRT_2);
+            let x_pdf = x * (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
+            (cdf + x_pdf, cdf + x_pdf.abs())
+        };
+        let xs: Vec<f32> = (-400_000..=400_000).map(|i| i as f32 * 4e-5).chain([0.0, -0.0, 30.0, -30.0]).collect();
+        let grad: Vec<f32> = (0..xs.len()).map(|i| 1.0 + (i % 7) as f32 * 0.25).collect();
+        let mut vector = vec![0f32; xs.len()];
+        gelu_backward_into(&mut vector, &xs, &grad);
+        let mut scalar = vec![0f32; xs.len()];
+        gelu_grad_body(&mut scalar, &xs, &grad);
+        for ((&x, (&v, &s)), &g) in xs.iter().zip(vector.iter().zip(&scalar)).zip(&grad) {
+            assert_eq!(v.to_bits(), s.to_bits(), "vector and scalar paths differ at {x}");
+            let (w, terms) = want(x);
+            let (w, terms) = (w * g as f64, terms * g as f64);
+            // a few ulp of the larger term: the two cancel where the derivative crosses zero (x near -0.75)
+            // (past the clamp at |x| = 14 the tails are below f32: an absolute 1e-36)
+            assert!((v as f64 - w).abs() <= (3e-7 * terms).max(1e-36 * g as f64), "gelu'({x}) * {g} = {v:e}, want {w:e}");
+        }
     }
 }

@@ -15,6 +15,7 @@ pub mod dpt;
 pub mod gelu;
 pub mod gs_adapter;
 pub mod int8;
+mod layer_norm;
 pub mod lifting;
 pub mod net;
 pub mod ops;

@@ -35,8 +35,12 @@ impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.contiguous()?;
         let (weight, bias) = (param(&self.weight), param(&self.bias));
-        // candle's fused kernel records no gradient (and has no f64); those cases take the composed form
-        if x.track_op() || weight.track_op() || bias.track_op() || x.dtype() == candle_core::DType::F64 {
+        // candle's fused kernel records no gradient (and has no f64): tracked f32 on the CPU takes ours (with a
+        // fused backward), the other cases the composed form
+        let tracked = x.track_op() || weight.track_op() || bias.track_op();
+        if tracked && cpu_kernels(x.device()) && x.dtype() == DType::F32 {
+            super::layer_norm::fused_layer_norm(&x, &weight, &bias, self.eps)
+        } else if tracked || x.dtype() == DType::F64 {
             candle_nn::ops::layer_norm_slow(&x, &weight, &bias, self.eps)
         } else {
             candle_nn::ops::layer_norm(&x, &weight, &bias, self.eps)
@@ -267,13 +271,6 @@ struct ParallelGeluErf;
 /// Elements per rayon task: big enough to amortise scheduling.
 const GELU_CHUNK: usize = 1 << 14;
 
-/// d/dx [x Φ(x)] = Φ(x) + x φ(x)
-fn gelu_grad_f32(v: f32) -> f32 {
-    let cdf = 0.5 * (1.0 + candle_core::cpu::erf::erf_f32(v * std::f32::consts::FRAC_1_SQRT_2));
-    let pdf = (-0.5 * v * v).exp() * 0.398_942_3;
-    cdf + v * pdf
-}
-
 impl candle_core::CustomOp1 for ParallelGeluErf {
     fn name(&self) -> &'static str {
         "parallel-gelu-erf"
@@ -292,10 +289,36 @@ impl candle_core::CustomOp1 for ParallelGeluErf {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        let x = arg.flatten_all()?.to_vec1::<f32>()?;
-        let d: Vec<f32> = x.iter().map(|&v| gelu_grad_f32(v)).collect();
-        let d = Tensor::from_vec(d, arg.shape(), arg.device())?;
-        Ok(Some(grad_res.mul(&d)?))
+        // this op only runs where the CPU kernels do (see `gelu_erf`), so its backward is a CPU kernel too
+        Ok(Some(arg.contiguous()?.apply_op2_no_bwd(&grad_res.contiguous()?, &GeluErfBackward)?))
+    }
+}
+
+/// `grad · gelu'(x)` over (x, grad), parallel and vectorised (was one serial scalar pass through libm's erf).
+struct GeluErfBackward;
+
+impl candle_core::CustomOp2 for GeluErfBackward {
+    fn name(&self) -> &'static str {
+        "parallel-gelu-erf-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &candle_core::CpuStorage,
+        lx: &candle_core::Layout,
+        g: &candle_core::CpuStorage,
+        lg: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        enter_cpu_kernel("parallel-gelu-erf-backward")?;
+        let (x, g) = (contiguous_slice::<f32>(x, lx, "gelu backward")?, contiguous_slice::<f32>(g, lg, "gelu backward")?);
+        if x.len() != g.len() {
+            candle_core::bail!("gelu backward: {} inputs, {} gradients", x.len(), g.len());
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(GELU_CHUNK).zip(x.par_chunks(GELU_CHUNK).zip(g.par_chunks(GELU_CHUNK))).for_each(|(o, (x, g))| {
+            super::gelu::gelu_backward_into(o, x, g);
+        });
+        Ok((candle_core::CpuStorage::F32(out), lx.shape().clone()))
     }
 }
 

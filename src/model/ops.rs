@@ -53,6 +53,9 @@ impl Module for LayerNorm {
 pub fn add_scaled(x: &Tensor, y: &Tensor, scale: &Tensor) -> Result<Tensor> {
     if untracked_cpu_f32(&[x, y, scale]) && x.dims() == y.dims() {
         x.contiguous()?.apply_op3_no_bwd(&y.contiguous()?, &scale.contiguous()?, &AddScaled)
+    } else if cpu_f32(&[x, y, scale]) && x.dims() == y.dims() {
+        // tracked: one node with its own backward instead of a broadcast multiply and an add
+        x.contiguous()?.apply_op3(&y.contiguous()?, &scale.contiguous()?, AddScaled)
     } else {
         x + y.broadcast_mul(scale)?
     }
@@ -79,6 +82,34 @@ impl CustomOp3 for AddScaled {
             }
         });
         Ok((CpuStorage::F32(out), lx.shape().clone()))
+    }
+
+    /// dx = g, dy = g ∘ scale, dscale = the column sums of g ∘ y.
+    fn bwd(&self, _x: &Tensor, y: &Tensor, scale: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        enter_cpu_kernel("add-scaled-backward")?;
+        let grad = grad.contiguous()?;
+        let dim = scale.elem_count();
+        let (dy, dscale) = with_cpu_slice(&grad, "add_scaled backward", |g| {
+            with_cpu_slice(y, "add_scaled backward", |ys| {
+                with_cpu_slice(scale, "add_scaled backward", |s| {
+                    if g.len() != ys.len() || dim == 0 || g.len() % dim != 0 {
+                        bail!("add_scaled backward: gradient {:?}, y {:?}, scale {:?} do not fit", grad.shape(), y.shape(), scale.shape());
+                    }
+                    let (mut dy, mut gy) = (vec![0f32; g.len()], vec![0f32; g.len()]);
+                    dy.par_chunks_mut(dim).zip(gy.par_chunks_mut(dim)).zip(g.par_chunks(dim).zip(ys.par_chunks(dim))).for_each(
+                        |((dyr, gyr), (gr, yr))| {
+                            for ((((d, p), &gv), &yv), &sv) in dyr.iter_mut().zip(gyr.iter_mut()).zip(gr).zip(yr).zip(s) {
+                                *d = gv * sv;
+                                *p = gv * yv;
+                            }
+                        },
+                    );
+                    Ok((dy, column_sums(&gy, dim)))
+                })
+            })
+        })?;
+        let dev = y.device();
+        Ok((Some(grad.clone()), Some(Tensor::from_vec(dy, y.shape(), dev)?), Some(Tensor::from_vec(dscale, scale.shape(), dev)?)))
     }
 }
 
@@ -122,6 +153,10 @@ impl Module for Linear {
             let (weight, bias) = (param(&self.weight), param(&self.bias));
             if untracked_cpu_f32(&[&x2, &weight, &bias]) {
                 x2.contiguous()?.apply_op3_no_bwd(&weight.contiguous()?, &bias.contiguous()?, &F32Linear)?
+            } else if cpu_f32(&[&x2, &weight, &bias]) {
+                // tracked: one node whose backward is three products of our own, not candle's matmul, transpose
+                // and broadcast add (each a node whose gradient candle accumulates into a zeroed buffer)
+                x2.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, F32Linear)?
             } else {
                 x2.matmul(&weight.t()?)?.broadcast_add(&bias)?
             }
@@ -157,7 +192,40 @@ pub(crate) fn bf16_product(ts: &[&Tensor]) -> bool {
 }
 
 fn untracked_cpu_f32(ts: &[&Tensor]) -> bool {
-    ts.iter().all(|t| cpu_kernels(t.device()) && t.dtype() == DType::F32 && !t.track_op())
+    cpu_f32(ts) && ts.iter().all(|t| !t.track_op())
+}
+
+/// Whether these tensors are f32 on the CPU, where our CPU kernels run.
+fn cpu_f32(ts: &[&Tensor]) -> bool {
+    ts.iter().all(|t| cpu_kernels(t.device()) && t.dtype() == DType::F32)
+}
+
+/// Runs `f` on the elements of a contiguous f32 CPU tensor, in place (no copy).
+fn with_cpu_slice<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(s) => f(contiguous_slice::<f32>(s, layout, what)?),
+        _ => bail!("{what}: the tensor is not on the CPU"),
+    }
+}
+
+/// Column sums of a row-major [rows, cols] matrix, over fixed bands of rows added in band order (the same result
+/// for any thread count).
+fn column_sums(a: &[f32], cols: usize) -> Vec<f32> {
+    const BAND_ROWS: usize = 256;
+    let partials: Vec<Vec<f64>> = a
+        .par_chunks(BAND_ROWS * cols)
+        .map(|band| {
+            let mut sums = vec![0f64; cols];
+            for row in band.chunks_exact(cols) {
+                for (s, &v) in sums.iter_mut().zip(row) {
+                    *s += v as f64;
+                }
+            }
+            sums
+        })
+        .collect();
+    (0..cols).map(|j| partials.iter().map(|p| p[j]).sum::<f64>() as f32).collect()
 }
 
 /// `x[m, k] · weightᵀ + bias` in f32 through [`blas::gemm_into`]: its bands of rows keep both cores busy (candle's
@@ -185,6 +253,36 @@ impl CustomOp3 for F32Linear {
             gemm_into((m, n, k), y.as_mut_ptr(), n, (true, 1.0), x.as_ptr(), (1, k), w.as_ptr(), (k, 1), Threads::All);
         }
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+
+    /// dx = g · w, dw = gᵀ · x (both in bands of rows on every core), db = the column sums of g.
+    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        enter_cpu_kernel("f32-linear-backward")?;
+        let ((m, k), n) = (x.dims2()?, w.dim(0)?);
+        let grad = grad.contiguous()?;
+        let (mut dx, mut dw) = (vec![0f32; m * k], vec![0f32; n * k]);
+        let db = with_cpu_slice(&grad, "linear backward", |g| {
+            with_cpu_slice(x, "linear backward", |xs| {
+                with_cpu_slice(w, "linear backward", |ws| {
+                    if g.len() != m * n || xs.len() != m * k || ws.len() != n * k {
+                        bail!("linear backward: gradient {:?}, input {:?}, weight {:?} do not fit", grad.shape(), x.shape(), w.shape());
+                    }
+                    // SAFETY: g is [m, n], w [n, k], x [m, k] row-major; gᵀ is g read with swapped strides; dx is
+                    // [m, k], dw [n, k].
+                    unsafe {
+                        gemm_into((m, k, n), dx.as_mut_ptr(), k, (false, 1.0), g.as_ptr(), (1, n), ws.as_ptr(), (1, k), Threads::All);
+                        gemm_into((n, k, m), dw.as_mut_ptr(), k, (false, 1.0), g.as_ptr(), (n, 1), xs.as_ptr(), (1, k), Threads::All);
+                    }
+                    Ok(column_sums(g, n))
+                })
+            })
+        })?;
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(dx, (m, k), dev)?),
+            Some(Tensor::from_vec(dw, (n, k), dev)?),
+            Some(Tensor::from_vec(db, n, dev)?),
+        ))
     }
 }
 
@@ -345,6 +443,38 @@ mod tests {
             let fd = (f(x0 + 1e-4) - f(x0 - 1e-4)) / 2e-4;
             assert!((g[i] as f64 - fd).abs() < 1e-4, "d gelu at {x0}: {} vs {fd}", g[i]);
         }
+    }
+
+    #[test]
+    fn tracked_linear_and_layer_scale_have_the_composed_gradients() {
+        let dev = Device::Cpu;
+        // rows off the 256-row bands of the bias sums
+        let (m, k, n) = (300, 48, 40);
+        let var = |shape: &[usize], std: f32| Var::from_tensor(&Tensor::randn(0f32, std, shape, &dev).unwrap()).unwrap();
+        let (x, w, b, y, scale) = (var(&[m, k], 1.0), var(&[n, k], 0.3), var(&[n], 0.3), var(&[m, n], 1.0), var(&[n], 0.5));
+        let probe = Tensor::randn(0f32, 1.0, (m, n), &dev).unwrap();
+        let lin = Linear { weight: w.as_tensor().clone(), bias: b.as_tensor().clone(), weight_bf16: Default::default(), weight_i8: Default::default(), int8: true };
+        let run = |fused: bool| {
+            let out = if fused {
+                add_scaled(&lin.forward(x.as_tensor()).unwrap(), y.as_tensor(), scale.as_tensor()).unwrap()
+            } else {
+                let l = x.as_tensor().matmul(&w.as_tensor().t().unwrap()).unwrap().broadcast_add(b.as_tensor()).unwrap();
+                (l + y.as_tensor().broadcast_mul(scale.as_tensor()).unwrap()).unwrap()
+            };
+            let grads = (&out * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let mut all = vec![out];
+            all.extend([&x, &w, &b, &y, &scale].map(|v| grads.get(v.as_tensor()).expect("every input receives a gradient").clone()));
+            all
+        };
+        let (fused, composed) = (run(true), run(false));
+        for (name, (a, c)) in ["out", "dx", "dw", "db", "dy", "dscale"].iter().zip(fused.iter().zip(&composed)) {
+            let scale = c.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let diff = (a - c).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff <= 1e-5 * scale.max(1.0), "{name}: difference {diff} (largest {scale})");
+        }
+        assert!(crate::model::dispatch::counts_of(crate::model::dispatch::PathKind::CpuKernel)
+            .get("f32-linear-backward")
+            .is_some_and(|&c| c > 0) || crate::model::dispatch::generic_mode());
     }
 
     #[test]

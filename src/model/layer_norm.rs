@@ -14,7 +14,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::dispatch::enter_cpu_kernel;
-use super::ops::contiguous_slice;
+use super::storage_slice::contiguous_slice;
 
 /// Rows per band of the weight and bias gradients' sums.
 const BAND_ROWS: usize = 64;

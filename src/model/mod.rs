@@ -24,6 +24,7 @@ pub mod rgc;
 pub mod rgc_init;
 pub mod rope;
 pub mod softmax;
+mod storage_slice;
 pub mod vecmath;
 pub mod winograd;
 

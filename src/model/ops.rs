@@ -10,6 +10,7 @@ use super::blas::{self, gemm_into, one, zero, Precision, Threads};
 use super::dispatch::{cpu_kernels, enter_cpu_kernel};
 use super::checkpoint::param;
 use super::int8;
+pub(crate) use super::storage_slice::contiguous_slice;
 use super::winograd::{self, Conv3x3, Tiling};
 
 /// LayerNorm over the last dimension with an explicit epsilon (DA3 mixes 1e-6 and 1e-5).
@@ -826,13 +827,6 @@ impl Module for Conv2d {
     }
 }
 
-/// The contiguous data of a CPU storage argument of a custom op.
-pub(crate) fn contiguous_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&T::cpu_storage_as_slice(s)?[a..b]),
-        None => bail!("{what}: input is not contiguous"),
-    }
-}
 
 /// A tensor's elements in row-major order.
 pub(crate) fn host_vec<T: WithDType>(t: &Tensor) -> Result<Vec<T>> {

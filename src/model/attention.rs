@@ -75,12 +75,12 @@ fn composed_backward(q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> Resul
         let qc = q.narrow(2, start, len)?;
         let go = grad.narrow(2, start, len)?.contiguous()?;
         let p = candle_nn::ops::softmax_last_dim(&(qc.matmul(&kt)? * scale)?)?; // [b, h, len, nk]
-        let o = p.matmul(&v)?;
+        let o = p.matmul(v)?;
         dv = (dv + p.t()?.matmul(&go)?)?;
         let dp = go.matmul(&v.t()?)?;
         let row = (&go * &o)?.sum_keepdim(3)?;
         let ds = (&p * dp.broadcast_sub(&row)?)?;
-        dq.push((ds.matmul(&k)? * scale)?);
+        dq.push((ds.matmul(k)? * scale)?);
         dk = (dk + (ds.t()?.matmul(&qc)? * scale)?)?;
         start += len;
     }

@@ -352,6 +352,18 @@ fn generic_ops_mode_announces_itself_and_reconstructs_the_same_cameras() {
 }
 
 #[test]
+fn an_unknown_attention_kernel_name_is_a_clear_error() {
+    let dir = temp_dir("attention-kernel");
+    for value in ["avx1024", ""] {
+        let out = dir.join(format!("out-{}", value.len()));
+        let mut c = bin();
+        c.arg("reconstruct").arg(repo("fixtures/examples")).arg("--model").arg(tiny_model()).arg("-o").arg(&out);
+        let o = c.args(["--process-res", "98"]).env("NODRIFT3R_ATTENTION", value).output().unwrap();
+        assert_clean_failure(&o, &out, &["NODRIFT3R_ATTENTION", "unknown"]);
+    }
+}
+
+#[test]
 fn an_unknown_int8_kernel_name_is_a_clear_error() {
     let dir = temp_dir("int8-kernel");
     for (value, needle) in [("vnni9000", "not a kernel"), ("", "not a kernel")] {

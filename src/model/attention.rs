@@ -19,6 +19,7 @@ use super::dispatch::{cpu_kernels, enter_cpu_kernel};
 use super::blas::{gemm_bf16_into, gemm_into, to_bf16, Threads};
 use super::ops::{contiguous_slice, softmax_last};
 use super::softmax::softmax_row;
+use super::storage_slice::with_cpu_slice;
 
 /// Upper bound on the elements of one score block (generic path, all pairs at once).
 const MAX_SCORE_ELEMS: usize = 32 * 1024 * 1024;
@@ -40,7 +41,7 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Resul
 fn untracked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     if cpu_kernels(q.device()) && q.dtype() == candle_core::DType::F32 {
         let bf16 = crate::model::ops::bf16_product(&[q, k, v]);
-        q.apply_op3_no_bwd(k, v, &CpuAttention { bf16, kernel: if bf16 { None } else { kernel_for(q.dim(3)?) } })
+        q.apply_op3_no_bwd(k, v, &CpuAttention { bf16, kernel: if bf16 { None } else { kernel_for(q.dim(3)?)? } })
     } else {
         chunked_attention(q, k, v)
     }
@@ -104,49 +105,55 @@ fn cpu_attention_backward(q: &Tensor, k: &Tensor, v: &Tensor, grad: &Tensor) -> 
     let (b, h, n, d) = q.dims4()?;
     let nk = k.dim(2)?;
     let scale = 1.0 / (d as f32).sqrt();
-    let host = |t: &Tensor| -> Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
-    let (q, k, v, g) = (host(q)?, host(k)?, host(v)?, host(grad)?);
     let (mut dq, mut dk, mut dv) = (vec![0f32; b * h * n * d], vec![0f32; b * h * nk * d], vec![0f32; b * h * nk * d]);
     let chunk = (BACKWARD_CHUNK_ELEMS / nk.max(1)).clamp(1, n.max(1));
-    dq.par_chunks_mut(n * d)
-        .zip(dk.par_chunks_mut(nk * d).zip(dv.par_chunks_mut(nk * d)))
-        .enumerate()
-        .for_each_init(
-            || (vec![0f32; chunk * nk], vec![0f32; chunk * nk]),
-            |(p, dp), (pair, (dq, (dk, dv)))| {
-                let (q, go) = (&q[pair * n * d..(pair + 1) * n * d], &g[pair * n * d..(pair + 1) * n * d]);
-                let (k, v) = (&k[pair * nk * d..(pair + 1) * nk * d], &v[pair * nk * d..(pair + 1) * nk * d]);
-                for start in (0..n).step_by(chunk) {
-                    let len = chunk.min(n - start);
-                    let (qc, goc, dqc) = (&q[start * d..(start + len) * d], &go[start * d..(start + len) * d], &mut dq[start * d..(start + len) * d]);
-                    let (p, dp) = (&mut p[..len * nk], &mut dp[..len * nk]);
-                    // SAFETY (all products): every pointer covers the matrix its (column, row) strides describe:
-                    // qc, goc, dqc [len, d], k, v, dk, dv [nk, d], p, dp [len, nk]; transposes are strided views.
-                    unsafe {
-                        // P = softmax(Q Kᵀ / √d)
-                        gemm_into((len, nk, d), p.as_mut_ptr(), nk, (false, scale), qc.as_ptr(), (1, d), k.as_ptr(), (d, 1), Threads::One);
-                        p.chunks_exact_mut(nk).for_each(|row| softmax_row(row, 1.0));
-                        // dV += Pᵀ dO
-                        gemm_into((nk, d, len), dv.as_mut_ptr(), d, (start > 0, 1.0), p.as_ptr(), (nk, 1), goc.as_ptr(), (1, d), Threads::One);
-                        // dP = dO Vᵀ
-                        gemm_into((len, nk, d), dp.as_mut_ptr(), nk, (false, 1.0), goc.as_ptr(), (1, d), v.as_ptr(), (d, 1), Threads::One);
-                    }
-                    // dS / √d = P ∘ (dP - rowsum(P ∘ dP)) / √d, in place of dP (the row sum in f64)
-                    for (ds, p) in dp.chunks_exact_mut(nk).zip(p.chunks_exact(nk)) {
-                        let row: f64 = ds.iter().zip(p).map(|(&a, &b)| a as f64 * b as f64).sum();
-                        let row = row as f32;
-                        for (x, &pv) in ds.iter_mut().zip(p) {
-                            *x = pv * (*x - row) * scale;
+    let what = "attention backward";
+    // the operands in place: q, k, v and the gradient are contiguous (the forward and `recomputed_backward` make them so)
+    with_cpu_slice(q, what, |q| with_cpu_slice(k, what, |k| with_cpu_slice(v, what, |v| with_cpu_slice(grad, what, |g| {
+        if q.len() != b * h * n * d || g.len() != q.len() || k.len() != b * h * nk * d || v.len() != k.len() {
+            candle_core::bail!("{what}: q {q}, k {k}, v {v} and gradient {g} elements do not fit", q = q.len(), k = k.len(), v = v.len(), g = g.len());
+        }
+        dq.par_chunks_mut(n * d)
+            .zip(dk.par_chunks_mut(nk * d).zip(dv.par_chunks_mut(nk * d)))
+            .enumerate()
+            .for_each_init(
+                || (vec![0f32; chunk * nk], vec![0f32; chunk * nk]),
+                |(p, dp), (pair, (dq, (dk, dv)))| {
+                    let (q, go) = (&q[pair * n * d..(pair + 1) * n * d], &g[pair * n * d..(pair + 1) * n * d]);
+                    let (k, v) = (&k[pair * nk * d..(pair + 1) * nk * d], &v[pair * nk * d..(pair + 1) * nk * d]);
+                    for start in (0..n).step_by(chunk) {
+                        let len = chunk.min(n - start);
+                        let (qc, goc, dqc) = (&q[start * d..(start + len) * d], &go[start * d..(start + len) * d], &mut dq[start * d..(start + len) * d]);
+                        let (p, dp) = (&mut p[..len * nk], &mut dp[..len * nk]);
+                        // SAFETY (all products): every pointer covers the matrix its (column, row) strides describe:
+                        // qc, goc, dqc [len, d], k, v, dk, dv [nk, d], p, dp [len, nk]; transposes are strided views.
+                        unsafe {
+                            // P = softmax(Q Kᵀ / √d)
+                            gemm_into((len, nk, d), p.as_mut_ptr(), nk, (false, scale), qc.as_ptr(), (1, d), k.as_ptr(), (d, 1), Threads::One);
+                            p.chunks_exact_mut(nk).for_each(|row| softmax_row(row, 1.0));
+                            // dV += Pᵀ dO
+                            gemm_into((nk, d, len), dv.as_mut_ptr(), d, (start > 0, 1.0), p.as_ptr(), (nk, 1), goc.as_ptr(), (1, d), Threads::One);
+                            // dP = dO Vᵀ
+                            gemm_into((len, nk, d), dp.as_mut_ptr(), nk, (false, 1.0), goc.as_ptr(), (1, d), v.as_ptr(), (d, 1), Threads::One);
+                        }
+                        // dS / √d = P ∘ (dP - rowsum(P ∘ dP)) / √d, in place of dP (the row sum in f64)
+                        for (ds, p) in dp.chunks_exact_mut(nk).zip(p.chunks_exact(nk)) {
+                            let row: f64 = ds.iter().zip(p).map(|(&a, &b)| a as f64 * b as f64).sum();
+                            let row = row as f32;
+                            for (x, &pv) in ds.iter_mut().zip(p) {
+                                *x = pv * (*x - row) * scale;
+                            }
+                        }
+                        unsafe {
+                            // dQ = dS K / √d; dK += dSᵀ Q / √d
+                            gemm_into((len, d, nk), dqc.as_mut_ptr(), d, (false, 1.0), dp.as_ptr(), (1, nk), k.as_ptr(), (1, d), Threads::One);
+                            gemm_into((nk, d, len), dk.as_mut_ptr(), d, (start > 0, 1.0), dp.as_ptr(), (nk, 1), qc.as_ptr(), (1, d), Threads::One);
                         }
                     }
-                    unsafe {
-                        // dQ = dS K / √d; dK += dSᵀ Q / √d
-                        gemm_into((len, d, nk), dqc.as_mut_ptr(), d, (false, 1.0), dp.as_ptr(), (1, nk), k.as_ptr(), (1, d), Threads::One);
-                        gemm_into((nk, d, len), dk.as_mut_ptr(), d, (start > 0, 1.0), dp.as_ptr(), (nk, 1), qc.as_ptr(), (1, d), Threads::One);
-                    }
-                }
-            },
-        );
+                },
+            );
+        Ok(())
+    }))))?;
     let dev = grad.device();
     let tensor = |data: Vec<f32>, rows: usize| Tensor::from_vec(data, (b, h, rows, d), dev);
     Ok((Some(tensor(dq, n)?), Some(tensor(dk, nk)?), Some(tensor(dv, nk)?)))
@@ -176,12 +183,13 @@ fn chunked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
 
 /// The kernel's tiling that f32 heads of `head_dim` channels take: the widest the CPU runs, unless
 /// `NODRIFT3R_ATTENTION=gemm` keeps the products on `gemm` or `=avx2` asks for the 256-bit tiles (for comparisons).
-fn kernel_for(head_dim: usize) -> Option<Tiling> {
+fn kernel_for(head_dim: usize) -> Result<Option<Tiling>> {
     static FORCED: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
     match FORCED.get_or_init(|| std::env::var("NODRIFT3R_ATTENTION").ok()).as_deref() {
-        Some("gemm") => None,
-        Some("avx2") => Some(Tiling::Avx2).filter(|t| t.runs(head_dim)),
-        _ => Tiling::best(head_dim),
+        Some("gemm") => Ok(None),
+        Some("avx2") => Ok(Some(Tiling::Avx2).filter(|t| t.runs(head_dim))),
+        None => Ok(Tiling::best(head_dim)),
+        Some(other) => candle_core::bail!("NODRIFT3R_ATTENTION={other:?}: unknown (use gemm or avx2, or leave it unset)"),
     }
 }
 

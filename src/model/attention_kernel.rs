@@ -15,6 +15,7 @@
 use std::arch::x86_64::*;
 
 use super::softmax::exp_row;
+use super::vecmath::{vector_unit, Simd};
 
 /// Query rows of a register tile.
 const TILE_ROWS: usize = 6;
@@ -43,19 +44,12 @@ impl Tiling {
 
     /// Whether this CPU runs these tiles for heads of `head_dim` channels (a multiple of the tile's columns).
     pub(crate) fn runs(self, head_dim: usize) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let cpu = match self {
-                Tiling::Avx512 => is_x86_feature_detected!("avx512f"),
-                Tiling::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
-            };
-            cpu && head_dim > 0 && head_dim.is_multiple_of(self.columns())
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = head_dim;
-            false
-        }
+        // the model's one vector-unit probe (AVX-512F + FMA, else AVX2 + FMA)
+        let cpu = match (self, vector_unit()) {
+            (Tiling::Avx512, unit) => unit == Simd::Avx512,
+            (Tiling::Avx2, unit) => unit != Simd::Baseline,
+        };
+        cpu && head_dim > 0 && head_dim.is_multiple_of(self.columns())
     }
 
     /// The widest tiling this CPU runs for `head_dim`, if any.
@@ -93,7 +87,7 @@ pub(crate) fn attend(tiling: Tiling, q: &[f32], k: &[f32], v: &[f32], (n, nk, d)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,fma")]
 unsafe fn attend_avx512(q: &[f32], k: &[f32], v: &[f32], shape: (usize, usize, usize), scale: f32, out: &mut [f32], scratch: &mut Scratch) {
     attend_blocked::<Avx512Tiles>(q, k, v, shape, scale, out, scratch)
 }

@@ -7,17 +7,16 @@
 //!
 //! The same formula: `y = (x - μ) / √(σ² + ε) · w + b` with the biased variance, its sums in f64 per row. The
 //! backward, with `x̂ = (x - μ)/σ` and `gw = g ∘ w`: `dx = (gw - mean(gw) - x̂ · mean(gw ∘ x̂)) / σ`,
-//! `dw = Σ_rows g ∘ x̂`, `db = Σ_rows g`; the row sums run over fixed bands of rows and are added in band order,
-//! so results do not depend on the thread count.
+//! `dw = Σ_rows g ∘ x̂`, `db = Σ_rows g`; the row sums run over `band_sums`' fixed bands of rows and are added in
+//! band order, so results do not depend on the thread count.
 
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::band_sums::{add_bands, BAND_ROWS};
 use super::dispatch::enter_cpu_kernel;
 use super::storage_slice::contiguous_slice;
 
-/// Rows per band of the weight and bias gradients' sums.
-const BAND_ROWS: usize = 64;
 
 /// `layer_norm(x, weight, bias)` with a fused backward (f32, CPU, contiguous x; `weight`, `bias` [dim]).
 pub(crate) fn fused_layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
@@ -129,11 +128,9 @@ impl CustomOp3 for LayerNormBackward {
                 (dw, db)
             })
             .collect();
-        let (dw_out, db_out) = sums.split_at_mut(dim);
-        for (i, (dw, db)) in dw_out.iter_mut().zip(db_out.iter_mut()).enumerate() {
-            *dw = partials.iter().map(|p| p.0[i]).sum::<f64>() as f32;
-            *db = partials.iter().map(|p| p.1[i]).sum::<f64>() as f32;
-        }
+        let (dw, db): (Vec<Vec<f64>>, Vec<Vec<f64>>) = partials.into_iter().unzip();
+        sums[..dim].copy_from_slice(&add_bands(&dw, dim));
+        sums[dim..].copy_from_slice(&add_bands(&db, dim));
         Ok((CpuStorage::F32(out), Shape::from((rows + 2, dim))))
     }
 }
@@ -151,8 +148,8 @@ mod tests {
     #[test]
     fn fused_layer_norm_matches_the_composed_form_and_its_gradients() {
         let dev = Device::Cpu;
-        // rows off the 64-row bands, a 1024-wide row like the backbone's, QK-norm's 64
-        for (rows, dim) in [(3, 16), (130, 1024), (200, 64)] {
+        // rows off the 256-row bands (600: three bands, the last ragged), a 1024-wide row like the backbone's, QK-norm's 64
+        for (rows, dim) in [(3, 16), (130, 1024), (600, 64)] {
             let x = Var::from_tensor(&(Tensor::randn(0f32, 2.0, (rows, dim), &dev).unwrap() + 0.5).unwrap()).unwrap();
             let w = Var::from_tensor(&Tensor::randn(1f32, 0.2, dim, &dev).unwrap()).unwrap();
             let b = Var::from_tensor(&Tensor::randn(0f32, 0.2, dim, &dev).unwrap()).unwrap();

@@ -4,6 +4,7 @@
 pub mod attention;
 mod attention_kernel;
 pub mod backbone;
+mod band_sums;
 pub mod blas;
 pub mod block;
 pub mod checkpoint;

@@ -11,6 +11,8 @@ use super::dispatch::{cpu_kernels, enter_cpu_kernel};
 use super::checkpoint::param;
 use super::int8;
 pub(crate) use super::storage_slice::contiguous_slice;
+use super::band_sums::column_sums;
+use super::storage_slice::with_cpu_slice;
 use super::winograd::{self, Conv3x3, Tiling};
 
 /// LayerNorm over the last dimension with an explicit epsilon (DA3 mixes 1e-6 and 1e-5).
@@ -96,16 +98,13 @@ impl CustomOp3 for AddScaled {
                     if g.len() != ys.len() || dim == 0 || g.len() % dim != 0 {
                         bail!("add_scaled backward: gradient {:?}, y {:?}, scale {:?} do not fit", grad.shape(), y.shape(), scale.shape());
                     }
-                    let (mut dy, mut gy) = (vec![0f32; g.len()], vec![0f32; g.len()]);
-                    dy.par_chunks_mut(dim).zip(gy.par_chunks_mut(dim)).zip(g.par_chunks(dim).zip(ys.par_chunks(dim))).for_each(
-                        |((dyr, gyr), (gr, yr))| {
-                            for ((((d, p), &gv), &yv), &sv) in dyr.iter_mut().zip(gyr.iter_mut()).zip(gr).zip(yr).zip(s) {
-                                *d = gv * sv;
-                                *p = gv * yv;
-                            }
-                        },
-                    );
-                    Ok((dy, column_sums(&gy, dim)))
+                    let mut dy = vec![0f32; g.len()];
+                    dy.par_chunks_mut(dim).zip(g.par_chunks(dim)).for_each(|(dyr, gr)| {
+                        for ((d, &gv), &sv) in dyr.iter_mut().zip(gr).zip(s) {
+                            *d = gv * sv;
+                        }
+                    });
+                    Ok((dy, column_sums(g, Some(ys), dim)))
                 })
             })
         })?;
@@ -201,33 +200,6 @@ fn cpu_f32(ts: &[&Tensor]) -> bool {
     ts.iter().all(|t| cpu_kernels(t.device()) && t.dtype() == DType::F32)
 }
 
-/// Runs `f` on the elements of a contiguous f32 CPU tensor, in place (no copy).
-fn with_cpu_slice<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    match &*storage {
-        candle_core::Storage::Cpu(s) => f(contiguous_slice::<f32>(s, layout, what)?),
-        _ => bail!("{what}: the tensor is not on the CPU"),
-    }
-}
-
-/// Column sums of a row-major [rows, cols] matrix, over fixed bands of rows added in band order (the same result
-/// for any thread count).
-fn column_sums(a: &[f32], cols: usize) -> Vec<f32> {
-    const BAND_ROWS: usize = 256;
-    let partials: Vec<Vec<f64>> = a
-        .par_chunks(BAND_ROWS * cols)
-        .map(|band| {
-            let mut sums = vec![0f64; cols];
-            for row in band.chunks_exact(cols) {
-                for (s, &v) in sums.iter_mut().zip(row) {
-                    *s += v as f64;
-                }
-            }
-            sums
-        })
-        .collect();
-    (0..cols).map(|j| partials.iter().map(|p| p[j]).sum::<f64>() as f32).collect()
-}
 
 /// `x[m, k] · weightᵀ + bias` in f32 through [`blas::gemm_into`]: its bands of rows keep both cores busy (candle's
 /// matmul splits one product and reached 1.4x one core's speed on two), and the product accumulates onto the bias
@@ -274,7 +246,7 @@ impl CustomOp3 for F32Linear {
                         gemm_into((m, k, n), dx.as_mut_ptr(), k, (false, 1.0), g.as_ptr(), (1, n), ws.as_ptr(), (1, k), Threads::All);
                         gemm_into((n, k, m), dw.as_mut_ptr(), k, (false, 1.0), g.as_ptr(), (n, 1), xs.as_ptr(), (1, k), Threads::All);
                     }
-                    Ok(column_sums(g, n))
+                    Ok(column_sums(g, None, n))
                 })
             })
         })?;

@@ -15,6 +15,7 @@ use candle_core::WithDType;
 use rayon::prelude::*;
 
 use super::blas::{gemm_into, zero, Threads};
+use super::vecmath::{vector_unit, Simd};
 
 /// Bytes of one block of transformed input tiles (and of its products): bounds the scratch memory, and keeps
 /// a block's operands in cache between the transforms and the products.
@@ -158,11 +159,11 @@ impl<const M: usize> Tiling<M> {
             let block = Block { g: *g, th, tw, ld, m_stride, r0, rows: rows_per_block.min(n * th - r0) };
             let len = block.rows * tw;
             // transformed inputs, [c][a²][ld]: channel ci's rows side by side
-            v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| match simd() {
+            v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| match vector_unit() {
                 // SAFETY: the CPU has the instructions `simd` found
                 Simd::Avx512 => unsafe { self.transform_channel_avx512(&block, x, ci, vc) },
                 Simd::Avx2 => unsafe { self.transform_channel_avx2(&block, x, ci, vc) },
-                Simd::Plain => self.transform_channel(&block, x, ci, vc),
+                Simd::Baseline => self.transform_channel(&block, x, ci, vc),
             });
             // a² products M_ξ [co, len] = U_ξ [co, c] · V_ξ [c, len], one per task
             prods.par_chunks_mut(m_stride).enumerate().for_each(|(xi, mx)| {
@@ -183,11 +184,11 @@ impl<const M: usize> Tiling<M> {
             y[first * co * h * w..(last + 1) * co * h * w].par_chunks_mut(h * w).enumerate().for_each(|(j, out)| {
                 let (i, o) = (first + j / co, j % co);
                 let b = bias.map_or(zero::<T>(), |b| b[o]);
-                match simd() {
+                match vector_unit() {
                     // SAFETY: the CPU has the instructions `simd` found
                     Simd::Avx512 => unsafe { self.finish_plane_avx512(&block, &prods, (i, o), b, relu, out) },
                     Simd::Avx2 => unsafe { self.finish_plane_avx2(&block, &prods, (i, o), b, relu, out) },
-                    Simd::Plain => self.finish_plane(&block, &prods, (i, o), b, relu, out),
+                    Simd::Baseline => self.finish_plane(&block, &prods, (i, o), b, relu, out),
                 }
             });
         }
@@ -225,22 +226,22 @@ impl<const M: usize> Tiling<M> {
         }
     }
 
-    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2,fma"))]
     unsafe fn transform_channel_avx2<T: WithDType>(&self, blk: &Block, x: &[T], ci: usize, vc: &mut [T]) {
         self.transform_channel(blk, x, ci, vc)
     }
 
-    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,fma"))]
     unsafe fn transform_channel_avx512<T: WithDType>(&self, blk: &Block, x: &[T], ci: usize, vc: &mut [T]) {
         self.transform_channel(blk, x, ci, vc)
     }
 
-    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,fma"))]
     unsafe fn finish_plane_avx512<T: WithDType>(&self, blk: &Block, prods: &[T], at: (usize, usize), b: T, relu: bool, out: &mut [T]) {
         self.finish_plane(blk, prods, at, b, relu, out)
     }
 
-    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2,fma"))]
     unsafe fn finish_plane_avx2<T: WithDType>(&self, blk: &Block, prods: &[T], at: (usize, usize), b: T, relu: bool, out: &mut [T]) {
         self.finish_plane(blk, prods, at, b, relu, out)
     }
@@ -304,34 +305,9 @@ struct Block {
     rows: usize,
 }
 
-/// The widest vector instructions the CPU has for the transforms, looked up once. The transforms are plain
-/// loops that the compiler widens in the `_avx2` / `_avx512` copies (rows of 8-112 tiles: 512-bit registers take
-/// half the instructions); additions and multiplications are never contracted, so every copy gives the same bits.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Simd {
-    Avx512,
-    Avx2,
-    Plain,
-}
-
-fn simd() -> Simd {
-    #[cfg(target_arch = "x86_64")]
-    {
-        static LEVEL: std::sync::OnceLock<Simd> = std::sync::OnceLock::new();
-        *LEVEL.get_or_init(|| {
-            if is_x86_feature_detected!("avx512f") {
-                Simd::Avx512
-            } else if is_x86_feature_detected!("avx2") {
-                Simd::Avx2
-            } else {
-                Simd::Plain
-            }
-        })
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    Simd::Plain
-}
-
+// The transforms are plain loops that the compiler widens in the `_avx2` / `_avx512` copies (rows of 8-112 tiles:
+// 512-bit registers take half the instructions), picked by the model's one vector-unit probe; additions and
+// multiplications are never contracted, so every copy gives the same bits.
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -409,13 +385,14 @@ mod tests {
 
     #[test]
     fn the_vectorised_transforms_give_the_same_bits_as_the_plain_ones() {
-        #[cfg(target_arch = "x86_64")]
-        let levels = [(is_x86_feature_detected!("avx2"), Simd::Avx2), (is_x86_feature_detected!("avx512f"), Simd::Avx512)];
-        #[cfg(not(target_arch = "x86_64"))]
-        let levels: [(bool, Simd); 0] = [];
-        let have: Vec<Simd> = levels.iter().filter(|(has, _)| *has).map(|&(_, level)| level).collect();
+        // every copy up to the widest the CPU has
+        let have = match vector_unit() {
+            Simd::Avx512 => vec![Simd::Avx2, Simd::Avx512],
+            Simd::Avx2 => vec![Simd::Avx2],
+            Simd::Baseline => vec![],
+        };
         if have.is_empty() {
-            eprintln!("no AVX2 on this CPU: only the plain transforms exist here, nothing to compare");
+            eprintln!("no AVX2 + FMA on this CPU: only the plain transforms exist here, nothing to compare");
             return;
         }
         // a row of 37 tiles: full 16- and 8-wide vectors plus a tail

@@ -5,7 +5,8 @@
 
 `python` is the reference venv outside the repo (depth-anything-3 0.1.1, torch 2.15.0 run on the CPU). Run both on
 the same machine with the same threads. One line per view count on stdout, in the layout of `format_train_row`
-(src/bench.rs): total, the forward stages (backbone, head, pose, gaussian head, render, losses), backward, RSS once
+(src/bench.rs): total, the forward stages (backbone, head, pose, gaussian head, render, losses), backward (split into
+the time inside checkpointed pieces per stage -- backbone blocks, head views -- and the rest), RSS once
 the forward and its graph are built, and the peak RSS of that view count (VmHWM, reset per view count as ours does)
 with the process maximum (ru_maxrss) beside it. Best of --repeats by total.
 
@@ -104,6 +105,36 @@ def random_init_(module, std=0.02, seed=0):
             p.copy_(v + 1.0 if unit else v)
 
 
+# Backward time per stage, measured as ours measures it (src/model/checkpoint.rs `backward_stage_times`): the time
+# inside checkpointed pieces (a backbone block, one view of a head), from the moment the gradient of a piece's
+# outputs arrives to the moment the gradients of its inputs are complete; everything between pieces is "rest".
+# Tensor hooks record those two moments: `enter` on each output of a piece, `leave` on each of its inputs.
+BACKWARD_EVENTS = []
+
+
+def mark(t, stage, kind):
+    if torch.is_grad_enabled() and t.requires_grad:
+        t.register_hook(lambda grad: BACKWARD_EVENTS.append((time.perf_counter(), stage, kind)))
+    return t
+
+
+def backward_stage_times(start, end):
+    """[(stage, seconds)] in the order stages were first reached, then "rest": each gap between two events goes to
+    the stage whose piece the later event leaves, every other gap to the rest."""
+    events = sorted(BACKWARD_EVENTS)
+    times, order = {}, []
+    clock = start
+    for t, stage, kind in events:
+        if kind == "leave":
+            if stage not in times:
+                times[stage] = 0.0
+                order.append(stage)
+            times[stage] += t - clock
+        clock = t
+    inside = sum(times.values())
+    return [(name, times[name]) for name in order] + [("rest", (end - start) - inside)]
+
+
 class CheckpointedBlock(torch.nn.Module):
     """A backbone block whose activations are recomputed in the backward (ours: `run_block`)."""
 
@@ -114,7 +145,9 @@ class CheckpointedBlock(torch.nn.Module):
     def forward(self, x, pos=None, attn_mask=None):
         if not torch.is_grad_enabled():
             return self.blk(x, pos=pos, attn_mask=attn_mask)
-        return checkpoint(self.blk, x, pos, attn_mask, use_reentrant=False)
+        # a view of its own for the input: x is also the previous block's output, whose `enter` hook must come after
+        y = checkpoint(self.blk, mark(x.view_as(x), "backbone", "leave"), pos, attn_mask, use_reentrant=False)
+        return mark(y, "backbone", "enter")
 
 
 def head_sizes(head):
@@ -139,7 +172,7 @@ def build(preset):
     return net, gs_head, (dim_in, features, out_channels)
 
 
-def run_head(head, feats, h, w, per_view_checkpoint, images=None):
+def run_head(stage, head, feats, h, w, per_view_checkpoint, images=None):
     """A DPT head's `_forward_impl` over the views: one checkpointed view at a time (ours: `run_chunked` when
     training), or all views at once. Returns the output dict's values, concatenated over the views."""
     n = feats[0].shape[0]
@@ -152,8 +185,8 @@ def run_head(head, feats, h, w, per_view_checkpoint, images=None):
         return piece(*feats, *([images] if images is not None else []))
     outs = []
     for v in range(n):
-        ins = [f[v:v + 1] for f in feats] + ([images[v:v + 1]] if images is not None else [])
-        outs.append(checkpoint(piece, *ins, use_reentrant=False))
+        ins = [mark(f[v:v + 1], stage, "leave") for f in feats] + ([images[v:v + 1]] if images is not None else [])
+        outs.append(tuple(mark(o, stage, "enter") for o in checkpoint(piece, *ins, use_reentrant=False)))
     return tuple(torch.cat(parts, 0) for parts in zip(*outs))
 
 
@@ -500,11 +533,11 @@ def train_step(net, gs_head, lpips, target, images, head_ckpt):
     feats, _ = net.backbone(images[None], cam_token=None, export_feat_layers=[], ref_view_strategy="first")
     flat = [f[0].reshape(s, *f[0].shape[2:]) for f in feats]
     lap("backbone")
-    depth, _depth_conf, ray, _ray_conf = run_head(net.head, flat, h, w, head_ckpt)
+    depth, _depth_conf, ray, _ray_conf = run_head("head", net.head, flat, h, w, head_ckpt)
     lap("head")
     pose_enc = net.cam_dec(feats[-1][1])  # [1, S, 9]
     lap("pose")
-    raw_gs, raw_conf = run_head(gs_head, flat, h, w, head_ckpt, images=images)
+    raw_gs, raw_conf = run_head("gaussian head", gs_head, flat, h, w, head_ckpt, images=images)
     gaussians = rgc_gaussians(raw_gs, raw_conf, ray, depth, images)
     lap("gaussian head")
     c2w, k = pose_encoding_to_extri_intri(pose_enc, (h, w))
@@ -519,9 +552,11 @@ def train_step(net, gs_head, lpips, target, images, head_ckpt):
         loss = loss + LOSS_LPIPS * lpips(nchw(rendered), nchw(target)).mean()
     lap("losses")
     rss = proc_status_kib("VmRSS")
+    BACKWARD_EVENTS.clear()
     tb = time.perf_counter()
     loss.backward()
-    backward = time.perf_counter() - tb
+    te = time.perf_counter()
+    backward = (te - tb, backward_stage_times(tb, te))
     total = time.perf_counter() - t_all
     return stages, backward, total, rss, (len(gaussians[0]), shown, pairs, float(loss))
 
@@ -572,8 +607,10 @@ def main():
               f"loss {loss:.4f}", file=sys.stderr, flush=True)
         peak, process_max = proc_status_kib("VmHWM"), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         st = ", ".join(f"{name} {d:.2f}s" for name, d in stages)
+        backward, backward_stages = backward
+        bst = " + ".join(f"{name} {d:.2f}s" for name, d in backward_stages)
         print(f"reference {args.preset} RGC training step, {s} views x {side}x{side}: total {total:.2f}s ({st}, "
-              f"backward {backward:.2f}s), RSS after forward {gib(rss)}, peak RSS {gib(peak)} "
+              f"backward {backward:.2f}s = {bst}), RSS after forward {gib(rss)}, peak RSS {gib(peak)} "
               f"(process max {gib(process_max)})", flush=True)
 
 

@@ -156,6 +156,8 @@ pub struct TrainStepRow {
     pub resolution: usize,
     pub stages: Vec<(&'static str, Duration)>,
     pub backward: Duration,
+    /// the backward's time inside checkpointed pieces per stage (backbone blocks, head views), then the rest
+    pub backward_stages: Vec<(&'static str, Duration)>,
     pub total: Duration,
     /// resident memory once the forward (with its graph) is built
     pub rss_after_forward: Option<u64>,
@@ -199,7 +201,19 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
         let grads = crate::model::checkpoint::backward(&terms.total, &vars.vars())?;
         let backward = tb.elapsed();
         drop(grads);
-        let row = TrainStepRow { views: s, resolution: side, stages: terms.timings, backward, total: t.elapsed(), rss_after_forward: after_forward, peak_rss_bytes: peak_rss_bytes() };
+        let mut backward_stages = crate::model::checkpoint::backward_stage_times();
+        let inside: Duration = backward_stages.iter().map(|(_, d)| *d).sum();
+        backward_stages.push(("rest", backward.saturating_sub(inside)));
+        let row = TrainStepRow {
+            views: s,
+            resolution: side,
+            stages: terms.timings,
+            backward,
+            backward_stages,
+            total: t.elapsed(),
+            rss_after_forward: after_forward,
+            peak_rss_bytes: peak_rss_bytes(),
+        };
         eprintln!("{}", format_train_row(preset_name, &row));
         rows.push(row);
     }
@@ -207,15 +221,16 @@ pub fn run_train_step(preset_name: &str, views: &[usize], resolution: usize, gpu
 }
 
 pub fn format_train_row(preset_name: &str, r: &TrainStepRow) -> String {
-    let stages: Vec<String> = r.stages.iter().map(|(n, d)| format!("{n} {:.2}s", d.as_secs_f64())).collect();
+    let seconds = |parts: &[(&str, Duration)]| parts.iter().map(|(n, d)| format!("{n} {:.2}s", d.as_secs_f64())).collect::<Vec<_>>();
     format!(
-        "{preset_name} RGC training step, {} views x {}x{}: total {:.2}s ({}, backward {:.2}s), RSS after forward {}, peak RSS {}",
+        "{preset_name} RGC training step, {} views x {}x{}: total {:.2}s ({}, backward {:.2}s = {}), RSS after forward {}, peak RSS {}",
         r.views,
         r.resolution,
         r.resolution,
         r.total.as_secs_f64(),
-        stages.join(", "),
+        seconds(&r.stages).join(", "),
         r.backward.as_secs_f64(),
+        seconds(&r.backward_stages).join(" + "),
         gib(r.rss_after_forward),
         gib(r.peak_rss_bytes)
     )

@@ -216,7 +216,7 @@ fn run_block(blk: &Block, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tenso
     }
     let (blk, rope) = (blk.clone(), rope.cloned());
     let piece: crate::model::checkpoint::Piece = std::sync::Arc::new(move |ins: &[Tensor]| Ok(vec![blk.forward(&ins[0], rope.as_ref())?]));
-    let mut out = crate::model::checkpoint::checkpoint(std::slice::from_ref(x), piece).map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
+    let mut out = crate::model::checkpoint::checkpoint("backbone", std::slice::from_ref(x), piece).map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
     Ok(out.remove(0))
 }
 

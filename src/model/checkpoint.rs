@@ -9,6 +9,7 @@
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use candle_core::{backprop::GradStore, Result, Shape, Tensor, TensorId, Var};
 
@@ -20,6 +21,11 @@ thread_local! {
     static SINK: RefCell<HashMap<TensorId, Tensor>> = RefCell::new(HashMap::new());
     /// Whether this thread is running a checkpointed piece's forward, whose graph is thrown away.
     static FORWARD_ONLY: Cell<bool> = const { Cell::new(false) };
+    /// Backward time spent inside checkpointed pieces (recompute + back-propagation), per stage, since the last
+    /// [`backward`]: exclusive, a nested piece's time counts for its own stage only.
+    static STAGE_TIMES: RefCell<Vec<(&'static str, Duration)>> = const { RefCell::new(Vec::new()) };
+    /// For each piece whose backward is running on this thread (innermost last): time spent in nested pieces.
+    static NESTED: RefCell<Vec<Duration>> = const { RefCell::new(Vec::new()) };
 }
 
 /// A parameter as the layers use it: inside a checkpointed piece's forward, a detached twin (zero-copy: the same
@@ -53,6 +59,7 @@ impl Drop for ForwardOnly {
 /// trainable variables (the sink is keyed by tensor id, the store needs the tensors).
 pub fn backward(loss: &Tensor, params: &[Var]) -> Result<GradStore> {
     SINK.with(|s| s.borrow_mut().clear());
+    STAGE_TIMES.with(|t| t.borrow_mut().clear());
     let mut grads = loss.backward()?;
     let sunk = SINK.with(|s| std::mem::take(&mut *s.borrow_mut()));
     for p in params {
@@ -67,10 +74,43 @@ pub fn backward(loss: &Tensor, params: &[Var]) -> Result<GradStore> {
     Ok(grads)
 }
 
+/// The backward time of the last [`backward`] on this thread spent inside checkpointed pieces, per stage (in the
+/// order the stages were first reached); the rest of the backward is the glue between them (losses, rendering,
+/// un-checkpointed layers).
+pub fn backward_stage_times() -> Vec<(&'static str, Duration)> {
+    STAGE_TIMES.with(|t| t.borrow().clone())
+}
+
+/// Runs `f` as the backward of a piece of `stage` and books its exclusive time.
+fn timed_backward<T>(stage: &'static str, f: impl FnOnce() -> T) -> T {
+    NESTED.with(|n| n.borrow_mut().push(Duration::ZERO));
+    let start = Instant::now();
+    let out = f();
+    let elapsed = start.elapsed();
+    let nested = NESTED.with(|n| {
+        let mut n = n.borrow_mut();
+        let own = n.pop().unwrap_or_default();
+        if let Some(parent) = n.last_mut() {
+            *parent += elapsed;
+        }
+        own
+    });
+    STAGE_TIMES.with(|t| {
+        let mut t = t.borrow_mut();
+        let exclusive = elapsed.saturating_sub(nested);
+        match t.iter_mut().find(|(s, _)| *s == stage) {
+            Some((_, d)) => *d += exclusive,
+            None => t.push((stage, exclusive)),
+        }
+    });
+    out
+}
+
 /// Runs `piece` on `inputs`; when anything is tracked, its intermediates are recomputed in the backward instead of
 /// kept. Inputs and outputs are any number of tensors of one dtype, on any device (the op is a
-/// [`custom_grad`](super::custom_grad) pass-through: nothing in it is device-specific).
-pub fn checkpoint(inputs: &[Tensor], piece: Piece) -> anyhow::Result<Vec<Tensor>> {
+/// [`custom_grad`](super::custom_grad) pass-through: nothing in it is device-specific). `stage` names the network
+/// part for [`backward_stage_times`].
+pub fn checkpoint(stage: &'static str, inputs: &[Tensor], piece: Piece) -> anyhow::Result<Vec<Tensor>> {
     // the forward runs on detached inputs and detached parameters ([`param`]): no graph is built
     let detached: Vec<Tensor> = inputs.iter().map(|t| t.detach()).collect();
     let outputs: Vec<Tensor> = {
@@ -84,7 +124,7 @@ pub fn checkpoint(inputs: &[Tensor], piece: Piece) -> anyhow::Result<Vec<Tensor>
         "checkpoint",
         &pack(inputs)?,
         pack(&outputs)?,
-        Box::new(move |arg, grad| recompute_backward(&piece, arg, grad, &in_shapes, &backward_shapes)),
+        Box::new(move |arg, grad| timed_backward(stage, || recompute_backward(&piece, arg, grad, &in_shapes, &backward_shapes))),
     )?;
     Ok(unpack(&packed, &out_shapes)?)
 }
@@ -173,7 +213,7 @@ mod tests {
         });
         let loss = |outs: &[Tensor]| (outs[0].sqr().unwrap().sum_all().unwrap() + (&outs[1] * 0.3).unwrap()).unwrap();
         let direct = piece(&[x.as_tensor().clone(), y.as_tensor().clone()]).unwrap();
-        let ck = checkpoint(&[x.as_tensor().clone(), y.as_tensor().clone()], piece.clone()).unwrap();
+        let ck = checkpoint("test", &[x.as_tensor().clone(), y.as_tensor().clone()], piece.clone()).unwrap();
         let (l1, l2) = (loss(&direct), loss(&ck));
         assert!((l1.to_scalar::<f64>().unwrap() - l2.to_scalar::<f64>().unwrap()).abs() < 1e-12);
         let g1 = l1.backward().unwrap();
@@ -212,7 +252,7 @@ mod tests {
         });
         let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 8), &dev).unwrap()).unwrap();
         let direct = piece(&[x.as_tensor().clone()]).unwrap();
-        let ck = checkpoint(&[x.as_tensor().clone()], piece.clone()).unwrap();
+        let ck = checkpoint("test", &[x.as_tensor().clone()], piece.clone()).unwrap();
         let loss = |o: &Tensor| o.sqr().unwrap().sum_all().unwrap();
         let g1 = loss(&direct[0]).backward().unwrap();
         let mut params = map.all_vars();

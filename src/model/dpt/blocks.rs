@@ -513,8 +513,9 @@ pub(super) type ChunkFn = std::sync::Arc<dyn Fn(&[Tensor], &ImageGeom, (usize, u
 /// The frame of every head forward: checks the 4 feature levels, then runs `f` on chunks of `cfg.chunk_size` views
 /// and concatenates each output field (and the traces) along the views. When the features record a graph (training),
 /// each view is a checkpointed chunk: its full-resolution maps are recomputed in the backward instead of kept, so a
-/// training step holds one view's head activations at a time.
+/// training step holds one view's head activations at a time; `stage` names the head in the backward's timings.
 pub(super) fn run_chunked(
+    stage: &'static str,
     cfg: &DptConfig,
     feats: &[Tensor],
     (ph, pw, h, w): (usize, usize, usize, usize),
@@ -530,7 +531,7 @@ pub(super) fn run_chunked(
         if recompute {
             let f = f.clone();
             let piece: crate::model::checkpoint::Piece = std::sync::Arc::new(move |ins: &[Tensor]| f(ins, &g, (s0, len), &mut None));
-            return Ok((crate::model::checkpoint::checkpoint(&views, piece)?, None));
+            return Ok((crate::model::checkpoint::checkpoint(stage, &views, piece)?, None));
         }
         let mut trace = traced.then(Trace::new);
         let o = f(&views, &g, (s0, len), &mut trace)?;

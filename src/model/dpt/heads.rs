@@ -111,7 +111,7 @@ impl DualDpt {
         traced: bool,
     ) -> anyhow::Result<(DualDptOutput, Option<Trace>)> {
         let head = self.clone();
-        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, _, trace| head.forward_chunk(chunk, g, trace)))?;
+        let (o, trace) = run_chunked("head", &self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, _, trace| head.forward_chunk(chunk, g, trace)))?;
         let mut it = o.into_iter();
         let mut next = || it.next().context("DualDPT: missing output field");
         let out = DualDptOutput { depth: next()?, depth_conf: next()?, ray: next()?, ray_conf: next()? };
@@ -213,7 +213,7 @@ impl Dpt {
         traced: bool,
     ) -> anyhow::Result<(DptOutput, Option<Trace>)> {
         let head = self.clone();
-        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, _, trace| {
+        let (o, trace) = run_chunked("head", &self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, _, trace| {
             let m = full_resolution_neck(&head.stages, &head.main, &head.output_conv1, chunk, g, head.cfg.upsample, trace)?;
             let depth = channel(&head.output_conv2.forward(&m)?, 0)?.exp()?;
             let sky = channel(&head.sky_output_conv2.forward(&m)?, 0)?.relu()?;
@@ -296,7 +296,7 @@ impl GsDpt {
             bail!("GSDPT images have shape {dims:?}, expected [{n}, 3, {h}, {w}]");
         }
         let (head, images) = (self.clone(), images.clone());
-        let (o, trace) = run_chunked(&self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, (s0, len), trace| {
+        let (o, trace) = run_chunked("gaussian head", &self.cfg, feats, (ph, pw, h, w), traced, Arc::new(move |chunk, g, (s0, len), trace| {
             let m = full_resolution_neck(&head.stages, &head.main, &head.output_conv1, chunk, g, head.cfg.upsample, trace)?;
             let m = (m + head.merge_images(&images.narrow(0, s0, len)?)?)?;
             let m = add_pos_embed(&m, g.h, g.w)?;

@@ -7,7 +7,8 @@
 //! pages). Advised blocks fault once per 2 MiB instead. Even so, the kernel zeroes every fresh huge page, and
 //! the DPT heads' maps (100 MB a tensor at 6 views) are allocated and freed conv after conv: that zeroing was a
 //! fifth of the head's time. So freed blocks of [`CACHE_FROM`] or more stay mapped, up to [`CACHE_BYTES`] in
-//! all, and an allocation of the same rounded size takes the most recent one back (layers repeat their shapes).
+//! all, and a large allocation takes kept pages back: the most recent block of its rounded size, else the start of
+//! a larger one, else the kept blocks moved into its fresh mapping (`FreeBlocks::obtain`).
 //! Linux only (elsewhere this is the system allocator), and the advice only where THP is in `madvise` or `always`
 //! mode; the binary installs it as its `#[global_allocator]`.
 
@@ -20,10 +21,12 @@ const HUGE_PAGE: usize = 2 << 20;
 
 /// Blocks from this size on are rounded up to whole huge pages and recycled.
 const CACHE_FROM: usize = 4 << 20;
-/// The most freed bytes kept mapped: bounds what the cache adds to the resident set.
-const CACHE_BYTES: usize = 1 << 30;
+/// The most freed bytes kept mapped: bounds what stays resident after a peak (the cache never raises the peak
+/// itself). A training step's maps swing by gigabytes between a piece's recompute and its backward, and fresh
+/// pages are dear on the VMs measured (a 2-view step's 2.3 GiB of them took 7.4 s of kernel time), so it is large.
+const CACHE_BYTES: usize = 4 << 30;
 /// The most freed blocks kept.
-const CACHE_SLOTS: usize = 64;
+const CACHE_SLOTS: usize = 256;
 /// Alignment of every recycled block, so that any request up to it can take any block of its size.
 const CACHE_ALIGN: usize = 4096;
 
@@ -51,22 +54,55 @@ impl FreeBlocks {
         FREE_BLOCKS.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    /// The most recently freed block of exactly `size` bytes, taken out of the list; without one, the oldest
-    /// blocks go back to the system until `size` bytes are released (or none are left), so that the fresh block
-    /// the caller maps next does not add to the resident set: the cache never raises the peak.
-    fn take_or_release(&mut self, size: usize) -> Option<*mut u8> {
+    /// A block of `size` (rounded) bytes and how many bytes at its start are recycled pages (already backed; the
+    /// rest is fresh and reads zero), or a null pointer if the system has no memory. In order of preference:
+    /// - the most recent kept block of exactly `size`;
+    /// - the start of the smallest larger one (its tail stays kept: the cut is at a huge-page boundary);
+    /// - a fresh mapping into which the kept blocks, largest first, are moved until it is covered (`mremap` moves
+    ///   the page tables, not the data; the last one may be cut), so fresh pages are faulted in only for what the
+    ///   whole cache cannot cover: the cache never raises the peak.
+    ///
+    /// Layers allocate a spread of sizes (a backward frees a map of one size and allocates the next of another):
+    /// exact matches alone left ~19 GiB of a 2-view training step to fresh, kernel-zeroed huge pages.
+    fn obtain(&mut self, size: usize) -> (*mut u8, usize) {
         if let Some(at) = (0..self.len).rev().find(|&i| self.blocks[i].1 == size) {
-            let (ptr, _) = self.remove(at);
-            return Some(ptr as *mut u8);
+            return (self.remove(at).0 as *mut u8, size);
         }
-        let mut released = 0;
-        while released < size && self.len > 0 {
+        if let Some(at) = (0..self.len).filter(|&i| self.blocks[i].1 > size).min_by_key(|&i| self.blocks[i].1) {
+            let (ptr, kept) = self.remove(at);
+            // SAFETY: the tail of a kept block (no owner), from a huge-page multiple on
+            unsafe { self.keep((ptr + size) as *mut u8, kept - size) };
+            return (ptr as *mut u8, size);
+        }
+        let fresh = advise(map(size), size);
+        let mut filled = 0;
+        while !fresh.is_null() && filled < size && self.len > 0 {
+            let at = (0..self.len).max_by_key(|&i| self.blocks[i].1).expect("a kept block");
+            let (ptr, kept) = self.remove(at);
+            let take = kept.min(size - filled);
+            // SAFETY: the first `take` bytes of a kept block (no owner) go to the uncovered part of `fresh`
+            if !unsafe { move_pages(ptr as *mut u8, take, fresh.add(filled)) } {
+                // SAFETY: it stayed where it was, still kept
+                unsafe { self.keep(ptr as *mut u8, kept) };
+                break;
+            }
+            if take < kept {
+                // SAFETY: the rest of that block, from a huge-page multiple on
+                unsafe { self.keep((ptr + take) as *mut u8, kept - take) };
+            }
+            filled += take;
+        }
+        (fresh, filled)
+    }
+
+    /// Hands every kept block back to the system.
+    #[cfg(test)]
+    fn clear(&mut self) {
+        while self.len > 0 {
             let (old, old_size) = self.remove(0);
-            released += old_size;
-            // SAFETY: every kept block came from `map` with its size and has no owner
+            // SAFETY: as in `obtain`
             unsafe { unmap(old as *mut u8, old_size) };
         }
-        None
     }
 
     fn remove(&mut self, at: usize) -> (usize, usize) {
@@ -107,23 +143,19 @@ unsafe impl GlobalAlloc for HugePageAlloc {
         let Some(rounded) = recycled_layout(layout) else {
             return advise(System.alloc(layout), layout.size());
         };
-        if let Some(ptr) = FreeBlocks::lock().take_or_release(rounded.size()) {
-            return ptr;
-        }
-        advise(map(rounded.size()), rounded.size())
+        FreeBlocks::lock().obtain(rounded.size()).0
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         let Some(rounded) = recycled_layout(layout) else {
             return advise(System.alloc_zeroed(layout), layout.size());
         };
-        if let Some(ptr) = FreeBlocks::lock().take_or_release(rounded.size()) {
-            // SAFETY: the block holds at least layout.size() bytes and now belongs to the caller
-            unsafe { std::ptr::write_bytes(ptr, 0, layout.size()) };
-            return ptr;
+        let (ptr, recycled) = FreeBlocks::lock().obtain(rounded.size());
+        if !ptr.is_null() {
+            // SAFETY: the first `recycled` bytes of the block are mapped and ours; the rest is fresh zero pages
+            unsafe { std::ptr::write_bytes(ptr, 0, recycled.min(layout.size())) };
         }
-        // a fresh mapping is zero
-        advise(map(rounded.size()), rounded.size())
+        ptr
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
@@ -189,6 +221,24 @@ fn map(size: usize) -> *mut u8 {
     }
 }
 
+/// Moves the `size` bytes of mapped pages at `from` to `to` (replacing what is mapped there); false if the system
+/// refused (a range over several mappings, say), and then nothing moved.
+unsafe fn move_pages(from: *mut u8, size: usize, to: *mut u8) -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: both ranges are whole mappings (or their start) owned by the allocator
+        let moved = unsafe {
+            libc::mremap(from as *mut libc::c_void, size, size, libc::MREMAP_MAYMOVE | libc::MREMAP_FIXED, to as *mut libc::c_void)
+        };
+        moved == to as *mut libc::c_void
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = (from, size, to);
+        false
+    }
+}
+
 /// Hands a block from [`map`] back to the kernel.
 ///
 /// # Safety
@@ -249,8 +299,7 @@ mod tests {
         let layout = Layout::from_size_align(size, 64).unwrap();
         // SAFETY: plain allocations, each used within its size and freed with its layout
         unsafe {
-            // start from an empty list (a size no block has releases them all)
-            assert!(FreeBlocks::lock().take_or_release(usize::MAX).is_none());
+            FreeBlocks::lock().clear();
             let p = HugePageAlloc.alloc(layout);
             assert!(!p.is_null());
             std::ptr::write_bytes(p, 7, size);
@@ -264,7 +313,7 @@ mod tests {
             assert_eq!(z, p, "the same rounded size at a larger alignment is served by the same block");
             assert!((0..size - 4096).step_by(4093).all(|i| *z.add(i) == 0), "alloc_zeroed zeroes a recycled block");
             HugePageAlloc.dealloc(z, Layout::from_size_align(size - 4096, 4096).unwrap());
-            // a miss hands cached blocks back to the system first, so the fresh block does not add to the resident set
+            // a larger request takes the kept block's pages along: nothing stays kept beside its fresh mapping
             let bigger = Layout::from_size_align(size + (4 << 20), 64).unwrap();
             let b = HugePageAlloc.alloc(bigger);
             assert!(!b.is_null());
@@ -292,6 +341,48 @@ mod tests {
             let o = HugePageAlloc.alloc(over);
             HugePageAlloc.dealloc(o, over);
             assert!(FreeBlocks::lock().bytes <= CACHE_BYTES, "a block over the bound goes straight back");
+        }
+    }
+
+    /// A request no kept block fits exactly takes the start of the smallest larger one (its tail stays kept), else
+    /// gathers the kept blocks into its fresh mapping, largest first: recycled pages keep their contents, the rest
+    /// reads zero, and nothing that was handed out stays kept.
+    #[test]
+    fn other_sizes_reuse_kept_pages_by_cutting_or_moving_them() {
+        let _turn = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+        let (small, large) = (Layout::from_size_align(6 << 20, 64).unwrap(), Layout::from_size_align(10 << 20, 64).unwrap());
+        // SAFETY: plain allocations, each used within its size and freed with its layout
+        unsafe {
+            FreeBlocks::lock().clear();
+            let a = HugePageAlloc.alloc(large);
+            std::ptr::write_bytes(a, 7, large.size());
+            HugePageAlloc.dealloc(a, large);
+            let cut = HugePageAlloc.alloc(small);
+            assert_eq!(cut, a, "the larger kept block serves the smaller request");
+            assert!((0..small.size()).step_by(4093).all(|i| *cut.add(i) == 7), "its pages are the kept ones");
+            assert_eq!(FreeBlocks::lock().bytes, large.size() - small.size(), "its tail stays kept");
+            std::ptr::write_bytes(cut, 9, small.size());
+            HugePageAlloc.dealloc(cut, small);
+            let gathered = HugePageAlloc.alloc(large);
+            assert!(!gathered.is_null());
+            assert!((0..small.size()).step_by(4093).all(|i| *gathered.add(i) == 9), "the largest kept block comes first");
+            assert!((small.size()..large.size()).step_by(4093).all(|i| *gathered.add(i) == 7), "then the kept tail");
+            assert_eq!(FreeBlocks::lock().bytes, 0);
+            std::ptr::write_bytes(gathered, 5, large.size());
+            HugePageAlloc.dealloc(gathered, large);
+            let larger = Layout::from_size_align(14 << 20, 64).unwrap();
+            let grown = HugePageAlloc.alloc(larger);
+            assert!((0..large.size()).step_by(4093).all(|i| *grown.add(i) == 5), "the kept pages moved to the start");
+            assert!((large.size()..larger.size()).step_by(4093).all(|i| *grown.add(i) == 0), "the rest is fresh");
+            assert_eq!(FreeBlocks::lock().bytes, 0);
+            std::ptr::write_bytes(grown, 3, larger.size());
+            HugePageAlloc.dealloc(grown, larger);
+            let zeroed = HugePageAlloc.alloc_zeroed(small);
+            assert!((0..small.size()).step_by(4093).all(|i| *zeroed.add(i) == 0), "alloc_zeroed zeroes a cut block");
+            HugePageAlloc.dealloc(zeroed, small);
+            let zeroed = HugePageAlloc.alloc_zeroed(larger);
+            assert!((0..larger.size()).step_by(4093).all(|i| *zeroed.add(i) == 0), "alloc_zeroed zeroes gathered pages");
+            HugePageAlloc.dealloc(zeroed, larger);
         }
     }
 

@@ -159,7 +159,11 @@ fn recompute_backward(piece: &Piece, arg: &Tensor, grad_res: &Tensor, in_shapes:
         if !o.track_op() {
             continue;
         }
-        let term = (o * g)?.sum_all()?;
+        // a scalar root whose gradient with respect to `o` is `g`: `(o * g).sum_all()` has the same gradient, but
+        // its backward also multiplies and accumulates full-size gradients for `g` and through the product
+        let g = g.clone();
+        let zero = Tensor::zeros((), o.dtype(), o.device())?;
+        let term = super::custom_grad::with_backward1("checkpoint-output-gradient", o, zero, Box::new(move |_, _| Ok(Some(g.clone()))))?;
         inner = Some(match inner {
             Some(acc) => (acc + term)?,
             None => term,

@@ -594,6 +594,9 @@ mod tests {
         for (c_in, c_out, k, s, p, h, w) in [
             (3, 4, 3, 1, 1, 7, 6),
             (SHIFTED_MIN_CHANNELS, 4, 3, 1, 1, 7, 6),
+            // the input gradient is a convolution with c_out input channels: Winograd / shifted products from there
+            (4, SHIFTED_MIN_CHANNELS, 3, 1, 1, 7, 6),
+            (5, SHIFTED_MIN_CHANNELS, 1, 1, 0, 5, 6),
             (3, 5, 1, 1, 0, 5, 6),
             (SHIFTED_MIN_CHANNELS, 5, 1, 1, 0, 5, 6),
             (2, 3, 3, 2, 1, 9, 8),
@@ -708,8 +711,9 @@ fn winograd() -> Option<Tiling<2>> {
 /// (`winograd.rs`; the DPT heads' convolutions), other stride-1 ones as k*k accumulated products over
 /// shifted views of the zero-padded input (no unfolded copy), everything else as im2col + one matrix
 /// product per tile of output rows (candle's direct CPU convolution reached ~12 GFLOP/s here, a third of
-/// its matmul). Its backward is hand-written and computes only what is tracked: dX = col2im(Wᵀ·dY),
-/// dW = dY·im2col(X)ᵀ, db = Σ dY. (candle 0.11's conv2d backward takes one output padding for both axes,
+/// its matmul). Its backward is hand-written and computes only what is tracked: dX = the convolution of dY with
+/// the flipped, transposed kernel for stride-1 'same' convolutions (the forward's kernels), col2im(Wᵀ·dY) for the
+/// others, dW = dY·im2col(X)ᵀ, db = Σ dY. (candle 0.11's conv2d backward takes one output padding for both axes,
 /// so a strided conv on an input whose height and width differ in parity gets a mis-shaped input gradient;
 /// it is also slow on the CPU.) Other devices and dtypes use candle's conv2d (`forward_candle`).
 #[derive(Debug, Clone)]
@@ -948,6 +952,19 @@ impl Geom {
     }
 }
 
+/// [co, c, k, k] -> [c, co, k, k] with each kernel rotated by 180°: the kernel of a stride-1 convolution's adjoint.
+fn flipped_transposed_kernel<T: WithDType>(w: &[T], co: usize, c: usize, k: usize) -> Vec<T> {
+    let kk = k * k;
+    let mut out = vec![zero::<T>(); w.len()];
+    for (o, row) in w.chunks_exact(c * kk).enumerate() {
+        for (ci, kernel) in row.chunks_exact(kk).enumerate() {
+            let dst = &mut out[(ci * co + o) * kk..(ci * co + o + 1) * kk];
+            dst.iter_mut().zip(kernel.iter().rev()).for_each(|(d, &v)| *d = v);
+        }
+    }
+    out
+}
+
 impl ConvOp {
     fn forward<T: WithDType>(&self, g: &Geom, x: &[T], wt: &[T], b: Option<&[T]>) -> Vec<T> {
         let Geom { c, co, k, ho, wo, .. } = *g;
@@ -1124,7 +1141,14 @@ impl ConvOp {
             _ => None,
         };
 
-        let dx = if x_t.track_op() {
+        let dx = if x_t.track_op() && self.stride == 1 && 2 * self.padding + 1 == g.k {
+            // a stride-1 'same' convolution's input gradient is the same kind of convolution of the gradient with
+            // the flipped, transposed kernel: the forward's kernels (Winograd for 3x3), not Wᵀ·dY products and col2im
+            let flipped = flipped_transposed_kernel(&host_vec::<T>(w_t)?, g.co, g.c, g.k);
+            let adjoint = Geom { c: g.co, co: g.c, ..g };
+            let op = ConvOp { stride: 1, padding: self.padding, relu: false, bf16: false };
+            Some(Tensor::from_vec(op.forward(&adjoint, &gm, &flipped, None), x_t.shape(), dev)?)
+        } else if x_t.track_op() {
             let wt = host_vec::<T>(w_t)?;
             let tile_rows = g.tile_rows::<T>();
             let mut dx = vec![zero::<T>(); g.n * g.in_len()];

@@ -327,7 +327,7 @@ fn a_training_step_dispatches_the_paths_its_mode_says() {
         for op in [
             "conv2d", "conv2d-relu", "cpu-attention", "cpu-attention-backward", "parallel-gelu-erf", "parallel-gelu-erf-backward",
             "fused-layer-norm", "fused-layer-norm-backward", "f32-linear-backward", "add-scaled-backward", "lpips-max-pool2d",
-            "lpips-normalize-channels",
+            "lpips-normalize-channels", "bilinear-upsample-backward",
         ] {
             assert!(cpu.get(op).is_some_and(|&n| n > 0), "CPU kernel {op} not counted: {cpu:?}");
         }

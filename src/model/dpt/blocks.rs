@@ -11,12 +11,16 @@ use crate::model::{Recorder, Trace};
 
 /// Bilinear resize with `align_corners=True` of an NCHW map to h×w: the single place that upsamples.
 pub fn upsample_bilinear_ac(x: &Tensor, h: usize, w: usize, mode: UpsampleMode) -> candle_core::Result<Tensor> {
-    // candle's own op has no backward: a tracked input always takes the differentiable form
+    let cpu_f32 = crate::model::dispatch::cpu_kernels(x.device()) && x.dtype() == candle_core::DType::F32;
+    if x.track_op() && cpu_f32 {
+        // one node whose backward is the resize's adjoint: the matmul form's five nodes carried full-size
+        // gradients of their reshapes and of the constant interpolation matrices
+        return x.contiguous()?.apply_op1(ParallelBilinear { h, w });
+    }
+    // candle's own op has no backward: elsewhere a tracked input takes the differentiable form
     let mode = if x.track_op() { UpsampleMode::Matmul } else { mode };
     match mode {
-        UpsampleMode::Native if crate::model::dispatch::cpu_kernels(x.device()) && x.dtype() == candle_core::DType::F32 => {
-            x.contiguous()?.apply_op1_no_bwd(&ParallelBilinear { h, w })
-        }
+        UpsampleMode::Native if cpu_f32 => x.contiguous()?.apply_op1_no_bwd(&ParallelBilinear { h, w }),
         // candle's identity shortcut copies the raw buffer, so hand it a contiguous tensor.
         UpsampleMode::Native => x.contiguous()?.upsample_bilinear2d(h, w, true),
         UpsampleMode::Matmul => {
@@ -80,6 +84,52 @@ impl candle_core::CustomOp1 for ParallelBilinear {
                 }
             });
         }
+        Ok((candle_core::CpuStorage::F32(dst), shape))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (_, _, hi, wi) = arg.dims4()?;
+        Ok(Some(grad_res.contiguous()?.apply_op1_no_bwd(&BilinearAdjoint { hi, wi })?))
+    }
+}
+
+/// The adjoint of [`ParallelBilinear`] (its input gradient): each output pixel's gradient goes back to its four
+/// source pixels with the forward's weights, accumulated in f64 per plane, parallel over the N·C planes.
+struct BilinearAdjoint {
+    hi: usize,
+    wi: usize,
+}
+
+impl candle_core::CustomOp1 for BilinearAdjoint {
+    fn name(&self) -> &'static str {
+        "bilinear-upsample-backward"
+    }
+
+    fn cpu_fwd(&self, s: &candle_core::CpuStorage, l: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        crate::model::dispatch::enter_cpu_kernel("bilinear-upsample-backward")?;
+        let grad = crate::model::ops::contiguous_slice::<f32>(s, l, "bilinear upsample backward")?;
+        let (n, c, h, w) = l.shape().dims4()?;
+        let (hi, wi) = (self.hi, self.wi);
+        let shape = candle_core::Shape::from((n, c, hi, wi));
+        if hi == 0 || wi == 0 || h == 0 || w == 0 {
+            candle_core::bail!("bilinear upsample backward: {hi}x{wi} -> {h}x{w} is empty");
+        }
+        let (rows, cols) = (bilinear_taps(hi, h), bilinear_taps(wi, w));
+        let mut dst = vec![0f32; n * c * hi * wi];
+        dst.par_chunks_mut(hi * wi).zip(grad.par_chunks(h * w)).for_each(|(out, plane)| {
+            let mut acc = vec![0f64; hi * wi];
+            for (g_row, &(r0, r1, wh)) in plane.chunks_exact(w).zip(&rows) {
+                for (&g, &(c0, c1, ww)) in g_row.iter().zip(&cols) {
+                    let (g_top, g_bottom) = (g as f64 * (1.0 - wh), g as f64 * wh);
+                    acc[r0 * wi + c0] += g_top * (1.0 - ww);
+                    acc[r0 * wi + c1] += g_top * ww;
+                    acc[r1 * wi + c0] += g_bottom * (1.0 - ww);
+                    acc[r1 * wi + c1] += g_bottom * ww;
+                }
+            }
+            out.iter_mut().zip(&acc).for_each(|(o, &a)| *o = a as f32);
+        });
         Ok((candle_core::CpuStorage::F32(dst), shape))
     }
 }
@@ -593,6 +643,34 @@ mod tests {
             assert_eq!(ours.dims(), candle.dims());
             let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&ours), bits(&candle), "{hi}x{wi} -> {ho}x{wo}");
+        }
+    }
+
+    /// The tracked CPU upsample (one op, its adjoint as the backward) gives the matmul form's values and input
+    /// gradients, and runs the adjoint kernel.
+    #[test]
+    fn the_tracked_upsample_has_the_matmul_forms_gradient() {
+        use crate::model::dispatch::{counts_of, PathKind};
+        for (hi, wi, ho, wo) in [(5, 5, 10, 10), (7, 4, 13, 9), (3, 4, 3, 4), (1, 2, 3, 5), (16, 17, 32, 34), (10, 10, 14, 14)] {
+            let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, hi, wi), &Device::Cpu).unwrap()).unwrap();
+            let weights = Tensor::randn(0f32, 1.0, (2, 3, ho, wo), &Device::Cpu).unwrap();
+            let ours = upsample_bilinear_ac(x.as_tensor(), ho, wo, UpsampleMode::Native).unwrap();
+            let reference = upsample_bilinear_ac(&x.as_tensor().detach(), ho, wo, UpsampleMode::Matmul).unwrap();
+            let max_diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(max_diff(&ours, &reference) < 1e-6, "{hi}x{wi} -> {ho}x{wo}: values");
+            let g_ours = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let xm = candle_core::Var::from_tensor(x.as_tensor()).unwrap();
+            let matmul_form = {
+                let (mw, mh) = (bilinear_matrix(wi, wo, &Device::Cpu).unwrap(), bilinear_matrix(hi, ho, &Device::Cpu).unwrap());
+                let y = xm.as_tensor().reshape((6 * hi, wi)).unwrap().matmul(&mw.t().unwrap()).unwrap().reshape((6, hi, wo)).unwrap();
+                mh.broadcast_matmul(&y).unwrap().reshape((2, 3, ho, wo)).unwrap()
+            };
+            let g_ref = (&matmul_form * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let (a, b) = (g_ours.get(x.as_tensor()).expect("no gradient through the upsample"), g_ref.get(xm.as_tensor()).unwrap());
+            assert!(max_diff(a, b) < 1e-5, "{hi}x{wi} -> {ho}x{wo}: gradients differ by {}", max_diff(a, b));
+        }
+        if !crate::model::dispatch::generic_mode() {
+            assert!(counts_of(PathKind::CpuKernel).get("bilinear-upsample-backward").is_some_and(|&n| n > 0));
         }
     }
 

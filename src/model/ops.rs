@@ -956,11 +956,13 @@ impl Geom {
 fn flipped_transposed_kernel<T: WithDType>(w: &[T], co: usize, c: usize, k: usize) -> Vec<T> {
     let kk = k * k;
     let mut out = vec![zero::<T>(); w.len()];
-    for (o, row) in w.chunks_exact(c * kk).enumerate() {
-        for (ci, kernel) in row.chunks_exact(kk).enumerate() {
-            let dst = &mut out[(ci * co + o) * kk..(ci * co + o + 1) * kk];
-            dst.iter_mut().zip(kernel.iter().rev()).for_each(|(d, &v)| *d = v);
-        }
+    if !out.is_empty() {
+        out.par_chunks_mut(co * kk).enumerate().for_each(|(ci, dst)| {
+            for (o, kernel) in dst.chunks_exact_mut(kk).enumerate() {
+                let src = &w[(o * c + ci) * kk..(o * c + ci + 1) * kk];
+                kernel.iter_mut().zip(src.iter().rev()).for_each(|(d, &v)| *d = v);
+            }
+        });
     }
     out
 }
@@ -1177,20 +1179,25 @@ impl ConvOp {
 
         let dw = if w_t.track_op() {
             let x = host_vec::<T>(x_t)?;
-            let mut dw = vec![zero::<T>(); g.co * ckk];
+            // dWᵀ = Σ im2col(X)·dYᵀ over the tiles: the large unfolded tile is the left operand, read along its rows
+            // and split between the workers, and each packs only the small gradient tile (as dW = dY·im2col(X)ᵀ,
+            // every worker packed the whole unfolded tile, transposed: more time in packing than in products)
+            let mut dw_t = vec![zero::<T>(); ckk * g.co];
             g.for_each_unfolded_tile(&x, |i, r0, rows, cols| {
-                // SAFETY: dst = the [co, ckk] weight gradient (accumulated), lhs = columns r0*wo.. of image i's
-                // [co, ho*wo] gradient, rhs = the transposed [ckk, rows*wo] tile.
+                // SAFETY: dst = the [ckk, co] transposed weight gradient (accumulated), lhs = the [ckk, rows*wo]
+                // tile, rhs = columns r0*wo.. of image i's [co, ho*wo] gradient, transposed.
                 unsafe {
                     gemm_into(
-                        (g.co, ckk, rows * wo),
-                        dw.as_mut_ptr(), ckk, (true, one::<T>()),
-                        gm.as_ptr().add(i * g.out_len() + r0 * wo), (1, hw_o),
-                        cols.as_ptr(), (rows * wo, 1),
+                        (ckk, g.co, rows * wo),
+                        dw_t.as_mut_ptr(), g.co, (true, one::<T>()),
+                        cols.as_ptr(), (1, rows * wo),
+                        gm.as_ptr().add(i * g.out_len() + r0 * wo), (hw_o, 1),
                         Threads::All,
                     );
                 }
             });
+            let mut dw = vec![zero::<T>(); g.co * ckk];
+            dw.par_chunks_mut(ckk).enumerate().for_each(|(o, row)| row.iter_mut().enumerate().for_each(|(j, d)| *d = dw_t[j * g.co + o]));
             Some(Tensor::from_vec(dw, w_t.shape(), dev)?)
         } else {
             None

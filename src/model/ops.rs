@@ -1177,7 +1177,11 @@ impl ConvOp {
             None
         };
 
-        let dw = if w_t.track_op() {
+        let winograd_dw = winograd().filter(|_| self.stride == 1 && g.k == 3 && self.padding == 1 && g.c >= SHIFTED_MIN_CHANNELS);
+        let dw = if let (true, Some(tiling)) = (w_t.track_op(), winograd_dw) {
+            let x = host_vec::<T>(x_t)?;
+            Some(Tensor::from_vec(tiling.weight_gradient(&Conv3x3 { n: g.n, c: g.c, h: g.h, w: g.w, co: g.co }, &x, &gm), w_t.shape(), dev)?)
+        } else if w_t.track_op() {
             let x = host_vec::<T>(x_t)?;
             // dWᵀ = Σ im2col(X)·dYᵀ over the tiles: the large unfolded tile is the left operand, read along its rows
             // and split between the workers, and each packs only the small gradient tile (as dW = dY·im2col(X)ᵀ,

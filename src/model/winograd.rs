@@ -195,6 +195,118 @@ impl<const M: usize> Tiling<M> {
         y
     }
 
+    /// The weight gradient [co, c, 3, 3] of `forward` from its input `x` and output gradient `gy` ([n, co, h, w]):
+    /// `dg = Gᵀ [Σ_tiles (Bᵀ d B) ⊙ (A dY Aᵀ)] G`, so the a² products P_ξ [co, c] = Ŷ_ξ [co, tiles] · V_ξ [c, tiles]ᵀ
+    /// replace the direct sum's 9 (the same 2.25× fewer multiply-adds as the forward); the input tiles are the
+    /// forward's transform, the gradient tiles `A dY Aᵀ` of each m×m output tile (zero past the map's edge).
+    pub(crate) fn weight_gradient<T: WithDType>(&self, g: &Conv3x3, x: &[T], gy: &[T]) -> Vec<T> {
+        let Conv3x3 { n, c, h, w, co } = *g;
+        let (a, aa) = (Self::A, Self::A * Self::A);
+        let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
+        let target = (BLOCK_BYTES / (aa * c.max(co) * std::mem::size_of::<T>())).max(MIN_BLOCK_TILES);
+        let rows_per_block = (target / tw).clamp(1, n * th);
+        let ld = rows_per_block * tw + 16;
+        let mut v = vec![zero::<T>(); c * aa * ld];
+        let mut e = vec![zero::<T>(); co * aa * ld];
+        // P_ξ accumulated over the blocks: [a²][co][c]
+        let mut p = vec![zero::<T>(); aa * co * c];
+        for r0 in (0..n * th).step_by(rows_per_block) {
+            let block = Block { g: *g, th, tw, ld, m_stride: 0, r0, rows: rows_per_block.min(n * th - r0) };
+            let len = block.rows * tw;
+            v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| match vector_unit() {
+                // SAFETY: the CPU has the instructions `simd` found
+                Simd::Avx512 => unsafe { self.transform_channel_avx512(&block, x, ci, vc) },
+                Simd::Avx2 => unsafe { self.transform_channel_avx2(&block, x, ci, vc) },
+                Simd::Baseline => self.transform_channel(&block, x, ci, vc),
+            });
+            e.par_chunks_mut(aa * ld).enumerate().for_each(|(o, ec)| match vector_unit() {
+                // SAFETY: the CPU has the instructions `simd` found
+                Simd::Avx512 => unsafe { self.transform_gradient_avx512(&block, gy, o, ec) },
+                Simd::Avx2 => unsafe { self.transform_gradient_avx2(&block, gy, o, ec) },
+                Simd::Baseline => self.transform_gradient(&block, gy, o, ec),
+            });
+            p.par_chunks_mut(co * c).enumerate().for_each(|(xi, px)| {
+                // SAFETY: dst is P_ξ, [co, c] row-major (accumulated); lhs is Ŷ_ξ, [co, len] with row stride a²·ld
+                // inside `e`; rhs is V_ξᵀ, [len, c] read from the [c, len] V_ξ (row stride a²·ld) inside `v`.
+                unsafe {
+                    gemm_into(
+                        (co, c, len),
+                        px.as_mut_ptr(), c, (true, T::from_f64(1.0)),
+                        e.as_ptr().add(xi * ld), (1, aa * ld),
+                        v.as_ptr().add(xi * ld), (aa * ld, 1),
+                        Threads::One,
+                    );
+                }
+            });
+        }
+        let mut dw = vec![zero::<T>(); co * c * 9];
+        dw.par_chunks_mut(9).enumerate().for_each(|(pair, k)| {
+            for j in 0..3 {
+                for l in 0..3 {
+                    let mut acc = 0f64;
+                    for r in 0..a {
+                        for s in 0..a {
+                            acc += self.g[r * 3 + j] * p[(r * a + s) * co * c + pair].to_f64() * self.g[s * 3 + l];
+                        }
+                    }
+                    k[j * 3 + l] = T::from_f64(acc);
+                }
+            }
+        });
+        dw
+    }
+
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2,fma"))]
+    unsafe fn transform_gradient_avx2<T: WithDType>(&self, blk: &Block, gy: &[T], o: usize, ec: &mut [T]) {
+        self.transform_gradient(blk, gy, o, ec)
+    }
+
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,fma"))]
+    unsafe fn transform_gradient_avx512<T: WithDType>(&self, blk: &Block, gy: &[T], o: usize, ec: &mut [T]) {
+        self.transform_gradient(blk, gy, o, ec)
+    }
+
+    /// `A dY Aᵀ` of output channel `o`'s m×m gradient tiles for the block's tile rows, into `ec` = [a²][ld].
+    #[inline(always)]
+    fn transform_gradient<T: WithDType>(&self, blk: &Block, gy: &[T], o: usize, ec: &mut [T]) {
+        let (a, tw, ld) = (Self::A, blk.tw, blk.ld);
+        let Conv3x3 { co, h, w, .. } = blk.g;
+        let mut phases = vec![zero::<T>(); M * tw];
+        // column half, [m][a][tw]: entry (dy, s, tx) = Σ_dx dY[M·ty + dy][M·tx + dx] · at[dx][s]
+        let mut half = vec![zero::<T>(); M * a * tw];
+        // at's columns, as coefficient rows
+        let at_cols: Vec<f64> = (0..a).flat_map(|s| (0..M).map(move |d| self.at[d * a + s])).collect();
+        for r in 0..blk.rows {
+            let (i, ty) = ((blk.r0 + r) / blk.th, (blk.r0 + r) % blk.th);
+            let plane = &gy[(i * co + o) * h * w..(i * co + o + 1) * h * w];
+            for dy in 0..M {
+                let y = M * ty + dy;
+                if y >= h {
+                    half[dy * a * tw..(dy + 1) * a * tw].fill(zero::<T>());
+                    continue;
+                }
+                let row = &plane[y * w..(y + 1) * w];
+                // phase dx holds pixels M·tx + dx, zero past the row's end
+                phases.fill(zero::<T>());
+                for (dx, ph) in phases.chunks_exact_mut(tw).enumerate() {
+                    for (d, &v) in ph.iter_mut().zip(row.iter().skip(dx).step_by(M)) {
+                        *d = v;
+                    }
+                }
+                for s in 0..a {
+                    let dst = &mut half[(dy * a + s) * tw..][..tw];
+                    combine(dst, &at_cols[s * M..(s + 1) * M], |dx| &phases[dx * tw..][..tw]);
+                }
+            }
+            for sr in 0..a {
+                for s in 0..a {
+                    let dst = &mut ec[(sr * a + s) * ld + r * tw..][..tw];
+                    combine(dst, &at_cols[sr * M..(sr + 1) * M], |dy| &half[(dy * a + s) * tw..][..tw]);
+                }
+            }
+        }
+    }
+
     /// The transformed tiles of input channel `ci` for the block's tile rows, into `vc` = [a²][ld].
     #[inline(always)]
     fn transform_channel<T: WithDType>(&self, blk: &Block, x: &[T], ci: usize, vc: &mut [T]) {
@@ -372,6 +484,47 @@ mod tests {
         }
     }
 
+    /// The direct weight gradient Σ dY[o, y, x] · x_pad[ci, y + ky - 1, x + kx - 1] in f64.
+    fn direct_weight_gradient(g: &Conv3x3, x: &[f64], gy: &[f64]) -> Vec<f64> {
+        let Conv3x3 { n, c, h, w, co } = *g;
+        let mut dw = vec![0.0; co * c * 9];
+        for i in 0..n {
+            for o in 0..co {
+                for ci in 0..c {
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            let mut acc = 0.0;
+                            for r in 0..h {
+                                for s in 0..w {
+                                    let (iy, ix) = (r as isize + ky as isize - 1, s as isize + kx as isize - 1);
+                                    if iy >= 0 && iy < h as isize && ix >= 0 && ix < w as isize {
+                                        acc += gy[((i * co + o) * h + r) * w + s] * x[((i * c + ci) * h + iy as usize) * w + ix as usize];
+                                    }
+                                }
+                            }
+                            dw[((o * c + ci) * 3 + ky) * 3 + kx] += acc;
+                        }
+                    }
+                }
+            }
+        }
+        dw
+    }
+
+    #[test]
+    fn the_weight_gradient_matches_the_direct_sum() {
+        // odd sizes leave partial edge tiles (their outputs do not exist: no gradient); the last has several blocks
+        for (n, c, h, w, co) in [(1, 1, 1, 1, 1), (2, 3, 5, 7, 4), (3, 8, 6, 4, 5), (2, 4, 1, 9, 3), (2, 1024, 30, 30, 2)] {
+            let g = Conv3x3 { n, c, h, w, co };
+            let (x, gy) = (values(n * c * h * w, 8), values(n * co * h * w, 9));
+            let want = direct_weight_gradient(&g, &x, &gy);
+            let got = F2.weight_gradient(&g, &x, &gy);
+            let scale = want.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+            let err = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max) / scale;
+            assert!(err < 1e-13, "{n}x{c}x{h}x{w} -> {co}: relative f64 error {err}");
+        }
+    }
+
     #[test]
     fn blocks_smaller_than_an_image_cover_every_tile() {
         // 1024 channels in f64 -> blocks of 64 tiles (4 tile rows): a 30x30 map has 15 per image, blocks start mid-image
@@ -405,8 +558,11 @@ mod tests {
         F2.transform_channel(&blk, &x, 1, &mut plain);
         let mut plain_out = vec![0f32; 9 * 73];
         F2.finish_plane(&blk, &prods, (1, 1), 0.25, true, &mut plain_out);
+        // the gradient transform reads [n, co, h, w]: the same values as two output channels
+        let mut plain_grad = vec![0f32; 16 * blk.ld];
+        F2.transform_gradient(&blk, &x[..2 * 2 * 9 * 73], 1, &mut plain_grad);
         for level in have {
-            let (mut wide, mut wide_out) = (vec![0f32; 16 * blk.ld], vec![0f32; 9 * 73]);
+            let (mut wide, mut wide_out, mut wide_grad) = (vec![0f32; 16 * blk.ld], vec![0f32; 9 * 73], vec![0f32; 16 * blk.ld]);
             // SAFETY: the CPU has the level's instructions (checked above)
             unsafe {
                 match level {
@@ -417,7 +573,12 @@ mod tests {
                     Simd::Avx512 => F2.finish_plane_avx512(&blk, &prods, (1, 1), 0.25, true, &mut wide_out),
                     _ => F2.finish_plane_avx2(&blk, &prods, (1, 1), 0.25, true, &mut wide_out),
                 }
+                match level {
+                    Simd::Avx512 => F2.transform_gradient_avx512(&blk, &x[..2 * 2 * 9 * 73], 1, &mut wide_grad),
+                    _ => F2.transform_gradient_avx2(&blk, &x[..2 * 2 * 9 * 73], 1, &mut wide_grad),
+                }
             }
+            assert!(plain_grad.iter().zip(&wide_grad).all(|(a, b)| a.to_bits() == b.to_bits()), "{level:?} gradient transforms differ");
             assert!(plain.iter().zip(&wide).all(|(a, b)| a.to_bits() == b.to_bits()), "{level:?} input transforms differ");
             assert!(plain_out.iter().zip(&wide_out).all(|(a, b)| a.to_bits() == b.to_bits()), "{level:?} output transforms differ");
         }

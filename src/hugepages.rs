@@ -23,7 +23,8 @@ const HUGE_PAGE: usize = 2 << 20;
 const CACHE_FROM: usize = 4 << 20;
 /// The most freed bytes kept mapped: bounds what stays resident after a peak (the cache never raises the peak
 /// itself). A training step's maps swing by gigabytes between a piece's recompute and its backward, and fresh
-/// pages are dear on the VMs measured (a 2-view step's 2.3 GiB of them took 7.4 s of kernel time), so it is large.
+/// pages are dear on the VMs measured (in a profile, a 2-view step's 2.3 GiB of them took 7.4 s of CPU in page
+/// faults), so it is large.
 const CACHE_BYTES: usize = 4 << 30;
 /// The most freed blocks kept.
 const CACHE_SLOTS: usize = 256;
@@ -63,7 +64,7 @@ impl FreeBlocks {
     ///   whole cache cannot cover: the cache never raises the peak.
     ///
     /// Layers allocate a spread of sizes (a backward frees a map of one size and allocates the next of another):
-    /// exact matches alone left ~19 GiB of a 2-view training step to fresh, kernel-zeroed huge pages.
+    /// with exact matches alone a 2-view training step mapped 14.9 GiB of fresh, kernel-zeroed pages, 2.2 GiB now.
     fn obtain(&mut self, size: usize) -> (*mut u8, usize) {
         if let Some(at) = (0..self.len).rev().find(|&i| self.blocks[i].1 == size) {
             return (self.remove(at).0 as *mut u8, size);

@@ -96,13 +96,18 @@ impl FreeBlocks {
         (fresh, filled)
     }
 
+    /// Hands the oldest kept block back to the system.
+    fn release_oldest(&mut self) {
+        let (old, old_size) = self.remove(0);
+        // SAFETY: every kept block satisfies `keep`'s contract and has no owner
+        unsafe { unmap(old as *mut u8, old_size) };
+    }
+
     /// Hands every kept block back to the system.
     #[cfg(test)]
     fn clear(&mut self) {
         while self.len > 0 {
-            let (old, old_size) = self.remove(0);
-            // SAFETY: as in `obtain`
-            unsafe { unmap(old as *mut u8, old_size) };
+            self.release_oldest();
         }
     }
 
@@ -117,7 +122,8 @@ impl FreeBlocks {
     /// Keeps `(ptr, size)`, handing the oldest blocks back to the system while the list is over its bounds.
     ///
     /// # Safety
-    /// `ptr` came from `map(size)` and is no longer used by anyone.
+    /// `ptr .. ptr + size` is mapped memory the allocator mapped (a block from `map`, or a huge-page-aligned part of
+    /// one), and no longer used by anyone.
     unsafe fn keep(&mut self, ptr: *mut u8, size: usize) {
         if size > CACHE_BYTES {
             // SAFETY: as the caller promises
@@ -125,9 +131,7 @@ impl FreeBlocks {
             return;
         }
         while self.len == CACHE_SLOTS || self.bytes + size > CACHE_BYTES {
-            let (old, old_size) = self.remove(0);
-            // SAFETY: every kept block satisfies this function's contract
-            unsafe { unmap(old as *mut u8, old_size) };
+            self.release_oldest();
         }
         self.blocks[self.len] = (ptr as usize, size);
         self.len += 1;

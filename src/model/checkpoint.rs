@@ -75,7 +75,7 @@ pub fn backward(loss: &Tensor, params: &[Var]) -> Result<GradStore> {
 }
 
 /// The backward time of the last [`backward`] on this thread spent inside checkpointed pieces, per stage (in the
-/// order the stages were first reached); the rest of the backward is the glue between them (losses, rendering,
+/// order in which a piece of each stage first finished its backward); the rest of the backward is the glue between them (losses, rendering,
 /// un-checkpointed layers).
 pub fn backward_stage_times() -> Vec<(&'static str, Duration)> {
     STAGE_TIMES.with(|t| t.borrow().clone())
@@ -231,6 +231,28 @@ mod tests {
             }
         }
         assert_eq!(ck[0].dtype(), DType::F64);
+    }
+
+    /// Each stage's backward time is booked once, exclusively: a piece checkpointed inside another piece counts for
+    /// its own stage, not its parent's; a new backward starts from an empty table.
+    #[test]
+    fn backward_stage_times_name_each_stage_and_leave_nested_time_out() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (64, 64), &dev).unwrap()).unwrap();
+        let inner: Piece = Arc::new(|ins: &[Tensor]| Ok(vec![ins[0].matmul(&ins[0])?.tanh()?]));
+        let outer: Piece = Arc::new(move |ins: &[Tensor]| Ok(checkpoint("inner", &[ins[0].sin()?], inner.clone())?));
+        let loss = checkpoint("outer", &[x.as_tensor().clone()], outer).unwrap()[0].sum_all().unwrap();
+        let t = std::time::Instant::now();
+        let grads = backward(&loss, std::slice::from_ref(&x)).unwrap();
+        let total = t.elapsed();
+        assert!(grads.get(x.as_tensor()).is_some());
+        let times = backward_stage_times();
+        let names: Vec<&str> = times.iter().map(|(s, _)| *s).collect();
+        assert_eq!(names, ["inner", "outer"], "the inner piece finishes its backward first");
+        let booked: Duration = times.iter().map(|(_, d)| *d).sum();
+        assert!(booked <= total, "nested time counted twice: {times:?} in {total:?}");
+        backward(&(x.as_tensor() * 2.0).unwrap().sum_all().unwrap(), std::slice::from_ref(&x)).unwrap();
+        assert!(backward_stage_times().is_empty(), "a backward without pieces books nothing");
     }
 
     /// The forward of a checkpointed piece sees detached parameters (so it takes the untracked kernels), the

@@ -713,7 +713,7 @@ fn winograd() -> Option<Tiling<2>> {
 /// product per tile of output rows (candle's direct CPU convolution reached ~12 GFLOP/s here, a third of
 /// its matmul). Its backward is hand-written and computes only what is tracked: dX = the convolution of dY with
 /// the flipped, transposed kernel for stride-1 'same' convolutions (the forward's kernels), col2im(Wᵀ·dY) for the
-/// others, dW = dY·im2col(X)ᵀ, db = Σ dY. (candle 0.11's conv2d backward takes one output padding for both axes,
+/// others; dW in Winograd's domain where the forward is Winograd's, im2col(X)·dYᵀ otherwise; db = Σ dY. (candle 0.11's conv2d backward takes one output padding for both axes,
 /// so a strided conv on an input whose height and width differ in parity gets a mis-shaped input gradient;
 /// it is also slow on the CPU.) Other devices and dtypes use candle's conv2d (`forward_candle`).
 #[derive(Debug, Clone)]
@@ -862,6 +862,16 @@ impl Geom {
         Ok(Self { n, c, h, w, co, k: kh, s, p, ho: (h + 2 * p - kh) / s + 1, wo: (w + 2 * p - kw) / s + 1 })
     }
 
+    /// The Winograd tiling when this convolution runs as one (3x3, stride 1, padding 1, enough input channels for
+    /// wide products): its forward, and its weight gradient in Winograd's domain.
+    fn winograd(&self) -> Option<Tiling<2>> {
+        winograd().filter(|_| self.s == 1 && self.k == 3 && self.p == 1 && self.c >= SHIFTED_MIN_CHANNELS)
+    }
+
+    fn conv3x3(&self) -> Conv3x3 {
+        Conv3x3 { n: self.n, c: self.c, h: self.h, w: self.w, co: self.co }
+    }
+
     fn ckk(&self) -> usize {
         self.c * self.k * self.k
     }
@@ -982,8 +992,8 @@ impl ConvOp {
             }
         };
         let bf16 = self.bf16 && T::DTYPE == DType::F32;
-        if let Some(tiling) = winograd().filter(|_| g.s == 1 && g.k == 3 && g.p == 1 && c >= SHIFTED_MIN_CHANNELS && !bf16) {
-            return tiling.forward(&Conv3x3 { n: g.n, c, h: g.h, w: g.w, co }, x, wt, b, relu);
+        if let Some(tiling) = g.winograd().filter(|_| !bf16) {
+            return tiling.forward(&g.conv3x3(), x, wt, b, relu);
         }
         let mut y = vec![zero::<T>(); g.n * g.out_len()];
         if g.s == 1 && c >= SHIFTED_MIN_CHANNELS {
@@ -1177,10 +1187,9 @@ impl ConvOp {
             None
         };
 
-        let winograd_dw = winograd().filter(|_| self.stride == 1 && g.k == 3 && self.padding == 1 && g.c >= SHIFTED_MIN_CHANNELS);
-        let dw = if let (true, Some(tiling)) = (w_t.track_op(), winograd_dw) {
+        let dw = if let (true, Some(tiling)) = (w_t.track_op(), g.winograd()) {
             let x = host_vec::<T>(x_t)?;
-            Some(Tensor::from_vec(tiling.weight_gradient(&Conv3x3 { n: g.n, c: g.c, h: g.h, w: g.w, co: g.co }, &x, &gm), w_t.shape(), dev)?)
+            Some(Tensor::from_vec(tiling.weight_gradient(&g.conv3x3(), &x, &gm), w_t.shape(), dev)?)
         } else if w_t.track_op() {
             let x = host_vec::<T>(x_t)?;
             // dWᵀ = Σ im2col(X)·dYᵀ over the tiles: the large unfolded tile is the left operand, read along its rows

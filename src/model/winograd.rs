@@ -140,16 +140,32 @@ impl<const M: usize> Tiling<M> {
         }
     }
 
+    /// How a batch is cut into blocks of whole tile rows (image i's tile row ty is row i·th + ty): (th, tw, tile
+    /// rows per block, ld = the row stride of the transformed tiles, padded so that a channel's rows do not share
+    /// cache sets).
+    fn blocking<T>(&self, g: &Conv3x3) -> (usize, usize, usize, usize) {
+        let Conv3x3 { n, c, h, w, co } = *g;
+        let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
+        let target = (BLOCK_BYTES / (Self::A * Self::A * c.max(co) * std::mem::size_of::<T>())).max(MIN_BLOCK_TILES);
+        let rows_per_block = (target / tw).clamp(1, n * th);
+        (th, tw, rows_per_block, rows_per_block * tw + 16)
+    }
+
+    /// The block's transformed input tiles `Bᵀ d B` into `v` = [c][a²][ld] (channel ci's rows side by side).
+    fn transform_inputs<T: WithDType>(&self, block: &Block, x: &[T], v: &mut [T]) {
+        v.par_chunks_mut(Self::A * Self::A * block.ld).enumerate().for_each(|(ci, vc)| match vector_unit() {
+            // SAFETY: the CPU has the instructions `simd` found
+            Simd::Avx512 => unsafe { self.transform_channel_avx512(block, x, ci, vc) },
+            Simd::Avx2 => unsafe { self.transform_channel_avx2(block, x, ci, vc) },
+            Simd::Baseline => self.transform_channel(block, x, ci, vc),
+        });
+    }
+
     /// `relu?(conv(x, wt) + bias)`, all [n, c, h, w] / [co, c, 3, 3] / [co] row-major.
     pub(crate) fn forward<T: WithDType>(&self, g: &Conv3x3, x: &[T], wt: &[T], bias: Option<&[T]>, relu: bool) -> Vec<T> {
         let Conv3x3 { n, c, h, w, co } = *g;
         let aa = Self::A * Self::A;
-        let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
-        // blocks of whole tile rows (image i's tile row ty is row i*th + ty)
-        let target = (BLOCK_BYTES / (aa * c.max(co) * std::mem::size_of::<T>())).max(MIN_BLOCK_TILES);
-        let rows_per_block = (target / tw).clamp(1, n * th);
-        // row stride of the transformed tiles, padded so that a channel's rows do not share cache sets
-        let ld = rows_per_block * tw + 16;
+        let (th, tw, rows_per_block, ld) = self.blocking::<T>(g);
         let u = self.transform_kernels(co, c, wt);
         let mut v = vec![zero::<T>(); c * aa * ld];
         let m_stride = co * ld + 16;
@@ -158,13 +174,7 @@ impl<const M: usize> Tiling<M> {
         for r0 in (0..n * th).step_by(rows_per_block) {
             let block = Block { g: *g, th, tw, ld, m_stride, r0, rows: rows_per_block.min(n * th - r0) };
             let len = block.rows * tw;
-            // transformed inputs, [c][a²][ld]: channel ci's rows side by side
-            v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| match vector_unit() {
-                // SAFETY: the CPU has the instructions `simd` found
-                Simd::Avx512 => unsafe { self.transform_channel_avx512(&block, x, ci, vc) },
-                Simd::Avx2 => unsafe { self.transform_channel_avx2(&block, x, ci, vc) },
-                Simd::Baseline => self.transform_channel(&block, x, ci, vc),
-            });
+            self.transform_inputs(&block, x, &mut v);
             // a² products M_ξ [co, len] = U_ξ [co, c] · V_ξ [c, len], one per task
             prods.par_chunks_mut(m_stride).enumerate().for_each(|(xi, mx)| {
                 // SAFETY: lhs is U_ξ, [co, c] row-major inside `u`; rhs is V_ξ, [c, len] with row stride a²·ld
@@ -200,12 +210,9 @@ impl<const M: usize> Tiling<M> {
     /// replace the direct sum's 9 (the same 2.25× fewer multiply-adds as the forward); the input tiles are the
     /// forward's transform, the gradient tiles `A dY Aᵀ` of each m×m output tile (zero past the map's edge).
     pub(crate) fn weight_gradient<T: WithDType>(&self, g: &Conv3x3, x: &[T], gy: &[T]) -> Vec<T> {
-        let Conv3x3 { n, c, h, w, co } = *g;
+        let Conv3x3 { n, c, co, .. } = *g;
         let (a, aa) = (Self::A, Self::A * Self::A);
-        let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
-        let target = (BLOCK_BYTES / (aa * c.max(co) * std::mem::size_of::<T>())).max(MIN_BLOCK_TILES);
-        let rows_per_block = (target / tw).clamp(1, n * th);
-        let ld = rows_per_block * tw + 16;
+        let (th, tw, rows_per_block, ld) = self.blocking::<T>(g);
         let mut v = vec![zero::<T>(); c * aa * ld];
         let mut e = vec![zero::<T>(); co * aa * ld];
         // P_ξ accumulated over the blocks: [a²][co][c]
@@ -213,12 +220,7 @@ impl<const M: usize> Tiling<M> {
         for r0 in (0..n * th).step_by(rows_per_block) {
             let block = Block { g: *g, th, tw, ld, m_stride: 0, r0, rows: rows_per_block.min(n * th - r0) };
             let len = block.rows * tw;
-            v.par_chunks_mut(aa * ld).enumerate().for_each(|(ci, vc)| match vector_unit() {
-                // SAFETY: the CPU has the instructions `simd` found
-                Simd::Avx512 => unsafe { self.transform_channel_avx512(&block, x, ci, vc) },
-                Simd::Avx2 => unsafe { self.transform_channel_avx2(&block, x, ci, vc) },
-                Simd::Baseline => self.transform_channel(&block, x, ci, vc),
-            });
+            self.transform_inputs(&block, x, &mut v);
             e.par_chunks_mut(aa * ld).enumerate().for_each(|(o, ec)| match vector_unit() {
                 // SAFETY: the CPU has the instructions `simd` found
                 Simd::Avx512 => unsafe { self.transform_gradient_avx512(&block, gy, o, ec) },

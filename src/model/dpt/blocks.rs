@@ -23,14 +23,17 @@ pub fn upsample_bilinear_ac(x: &Tensor, h: usize, w: usize, mode: UpsampleMode) 
         UpsampleMode::Native if cpu_f32 => x.contiguous()?.apply_op1_no_bwd(&ParallelBilinear { h, w }),
         // candle's identity shortcut copies the raw buffer, so hand it a contiguous tensor.
         UpsampleMode::Native => x.contiguous()?.upsample_bilinear2d(h, w, true),
-        UpsampleMode::Matmul => {
-            let (n, c, hi, wi) = x.dims4()?;
-            let mw_t = bilinear_matrix(wi, w, x.device())?.t()?.to_dtype(x.dtype())?; // [wi, w]
-            let mh = bilinear_matrix(hi, h, x.device())?.to_dtype(x.dtype())?; // [h, hi]
-            let y = x.reshape((n * c * hi, wi))?.matmul(&mw_t)?.reshape((n * c, hi, w))?;
-            mh.broadcast_matmul(&y)?.reshape((n, c, h, w))
-        }
+        UpsampleMode::Matmul => upsample_matmul(x, h, w),
     }
+}
+
+/// The differentiable form of the resize, `Mh·X·Mwᵀ` with the fixed interpolation matrices (every device).
+fn upsample_matmul(x: &Tensor, h: usize, w: usize) -> candle_core::Result<Tensor> {
+    let (n, c, hi, wi) = x.dims4()?;
+    let mw_t = bilinear_matrix(wi, w, x.device())?.t()?.to_dtype(x.dtype())?; // [wi, w]
+    let mh = bilinear_matrix(hi, h, x.device())?.to_dtype(x.dtype())?; // [h, hi]
+    let y = x.reshape((n * c * hi, wi))?.matmul(&mw_t)?.reshape((n * c, hi, w))?;
+    mh.broadcast_matmul(&y)?.reshape((n, c, h, w))
 }
 
 /// candle's align_corners bilinear resize (the same f64 arithmetic, so the same bits), parallel over the N·C planes:
@@ -659,12 +662,9 @@ mod tests {
             let max_diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(max_diff(&ours, &reference) < 1e-6, "{hi}x{wi} -> {ho}x{wo}: values");
             let g_ours = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            // the form other devices take for a tracked input
             let xm = candle_core::Var::from_tensor(x.as_tensor()).unwrap();
-            let matmul_form = {
-                let (mw, mh) = (bilinear_matrix(wi, wo, &Device::Cpu).unwrap(), bilinear_matrix(hi, ho, &Device::Cpu).unwrap());
-                let y = xm.as_tensor().reshape((6 * hi, wi)).unwrap().matmul(&mw.t().unwrap()).unwrap().reshape((6, hi, wo)).unwrap();
-                mh.broadcast_matmul(&y).unwrap().reshape((2, 3, ho, wo)).unwrap()
-            };
+            let matmul_form = upsample_matmul(xm.as_tensor(), ho, wo).unwrap();
             let g_ref = (&matmul_form * &weights).unwrap().sum_all().unwrap().backward().unwrap();
             let (a, b) = (g_ours.get(x.as_tensor()).expect("no gradient through the upsample"), g_ref.get(xm.as_tensor()).unwrap());
             assert!(max_diff(a, b) < 1e-5, "{hi}x{wi} -> {ho}x{wo}: gradients differ by {}", max_diff(a, b));
